@@ -1,0 +1,1 @@
+"""Bag I/O: layout, streaming reader, writer, detection conversions."""

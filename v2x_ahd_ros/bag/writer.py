@@ -1,0 +1,232 @@
+"""Write one scenario as a rosbag2 directory (MCAP storage, zstd-compressed chunks, metadata.yaml).
+
+Uses rosbags' Writer with ``CompressionMode.STORAGE``: MCAP chunks (~1 MiB uncompressed) are zstd
+compressed inside the .mcap file, which ``ros2 bag``, rosbags' AnyReader and the ``mcap`` library
+all read natively (unlike FILE mode, which compresses the whole file). Messages stream to disk
+chunk by chunk; nothing of the bag is kept in memory.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+
+from v2x_ahd_ros.bag.detections import boxes_to_rosbags_msg
+from v2x_ahd_ros.bag.layout import (
+    AGENTS_TOPIC,
+    AGENTS_TYPE,
+    CLOUD_TYPE,
+    DETECTIONS_TYPE,
+    GT_TOPIC,
+    MAP_FRAME,
+    POSE_TYPE,
+    TF_TOPIC,
+    TF_TYPE,
+    AgentInfo,
+    detections_topic,
+    get_typestore,
+    ns_to_sec_nanosec,
+)
+from v2x_ahd_ros.geometry import se3_to_tq
+from v2x_ahd_ros.pointcloud import xyzi_to_cloud_fields
+
+__all__ = ["BagWriteError", "ScenarioWriter"]
+
+log = logging.getLogger(__name__)
+
+
+class BagWriteError(RuntimeError):
+    """Writing a bag failed; the message names the bag and the problem."""
+
+
+class ScenarioWriter:
+    """Context manager writing the bag layout of docs/architecture.md.
+
+    >>> with ScenarioWriter(path, agents) as w:
+    ...     w.write_agents(stamp_ns)
+    ...     w.write_sweep("cav_0", stamp_ns, points, T_map_sensor)
+    ...     w.write_ground_truth(stamp_ns, boxes, ids, classes)
+    """
+
+    def __init__(self, path: str | Path, agents: Sequence[AgentInfo], typestore: Any = None,
+                 *, compress: bool = True, write_tf: bool = True,
+                 quantize_m: float | None = None) -> None:
+        """``quantize_m``: optional lossy rounding of x, y, z to a power-of-two step <= this
+        (e.g. 0.004 -> 2**-8 m, error <= 2 mm): zeroed low mantissa bits make the zstd chunks
+        about a third smaller for real LiDAR clouds. None (default) stores points exactly."""
+        self.path = Path(path)
+        self.quant_step: float | None = None
+        if quantize_m is not None:
+            if not quantize_m > 0:
+                raise ValueError(f"quantize_m must be positive, got {quantize_m}")
+            self.quant_step = float(2.0 ** np.floor(np.log2(quantize_m)))
+        self.agents = {a.name: a for a in agents}
+        if len(self.agents) != len(agents):
+            raise ValueError(f"{self.path}: duplicate agent names in {[a.name for a in agents]}")
+        self.typestore = typestore if typestore is not None else get_typestore()
+        self.compress = compress
+        self.write_tf = write_tf
+        self._writer: Any = None
+        self._conns: dict[str, Any] = {}
+        self._agents_pending = False
+        self.counts: dict[str, int] = {}
+
+    # -- life cycle -------------------------------------------------------------------------
+    def open(self) -> ScenarioWriter:
+        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+
+        if self.path.exists():
+            raise BagWriteError(f"{self.path}: already exists (rosbag2 refuses to overwrite)")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        w = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        if self.compress:
+            w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        w.open()
+        self._writer = w
+        self._conn(AGENTS_TOPIC, AGENTS_TYPE)
+        for a in self.agents.values():
+            self._conn(a.points_topic, CLOUD_TYPE)
+            self._conn(a.pose_topic, POSE_TYPE)
+        if self.write_tf:
+            self._conn(TF_TOPIC, TF_TYPE)
+        self._conn(GT_TOPIC, DETECTIONS_TYPE)
+        return self
+
+    def close(self) -> None:
+        if self._writer is not None:
+            if self._agents_pending:  # never leave a bag without its agent list
+                self.write_agents(0)
+            self._writer.close()
+            self._writer = None
+
+    def __enter__(self) -> ScenarioWriter:
+        return self.open()
+
+    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _conn(self, topic: str, msgtype: str, msgdef: str | None = None,
+              rihs01: str | None = None) -> Any:
+        c = self._conns.get(topic)
+        if c is None:
+            if self._writer is None:
+                raise BagWriteError(f"{self.path}: writer is not open")
+            if msgdef is None and msgtype not in self.typestore.fielddefs:
+                raise BagWriteError(f"{self.path}: topic {topic}: message type {msgtype} is not "
+                                    "registered in the typestore and no msgdef was given")
+            kw: dict[str, Any] = {"typestore": self.typestore}
+            if msgdef is not None:
+                # rosbags needs some hash; all zeros marks "unknown" for a foreign type.
+                kw = {"msgdef": msgdef, "rihs01": rihs01 or "RIHS01_" + "0" * 64}
+            c = self._writer.add_connection(topic, msgtype, **kw)
+            self._conns[topic] = c
+        elif c.msgtype != msgtype:
+            raise BagWriteError(f"{self.path}: topic {topic} has type {c.msgtype}, not {msgtype}")
+        return c
+
+    def _put(self, topic: str, msgtype: str, stamp_ns: int, msg: Any) -> None:
+        if self._agents_pending and topic != AGENTS_TOPIC:
+            self.write_agents(stamp_ns)
+        data = self.typestore.serialize_cdr(msg, msgtype)
+        self._writer.write(self._conn(topic, msgtype), int(stamp_ns), data)
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def _header(self, stamp_ns: int, frame_id: str) -> Any:
+        t = self.typestore.types
+        sec, nsec = ns_to_sec_nanosec(stamp_ns)
+        stamp = t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
+        return t["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
+
+    def _agent(self, agent: str | AgentInfo) -> AgentInfo:
+        name = agent.name if isinstance(agent, AgentInfo) else agent
+        if name not in self.agents:
+            raise BagWriteError(f"{self.path}: unknown agent {name!r} (known: {list(self.agents)})")
+        return self.agents[name]
+
+    # -- the layout -----------------------------------------------------------------------------
+    def write_agents(self, stamp_ns: int | None = None) -> None:
+        """Write the /agents list (call once at the start; may repeat).
+
+        With ``stamp_ns=None`` the list is written just before the next message, with its stamp,
+        so the bag's start time is the first sweep's (not 0).
+        """
+        if stamp_ns is None:
+            self._agents_pending = True
+            return
+        self._agents_pending = False
+        t = self.typestore.types
+        Info = t["v2x_ahd_msgs/msg/AgentInfo"]
+        infos = [Info(name=a.name, agent_type=int(a.agent_type), frame_id=a.frame_id,
+                      points_topic=a.points_topic, pose_topic=a.pose_topic,
+                      sensor_height=float(a.sensor_height)) for a in self.agents.values()]
+        msg = t[AGENTS_TYPE](header=self._header(stamp_ns, MAP_FRAME), agents=infos)
+        self._put(AGENTS_TOPIC, AGENTS_TYPE, stamp_ns, msg)
+
+    def write_sweep(self, agent: str | AgentInfo, stamp_ns: int, points: np.ndarray,
+                    T_map_sensor: np.ndarray) -> None:
+        """One LiDAR sweep: PointCloud2 (sensor frame) + PoseStamped (map) + /tf, same stamp."""
+        a = self._agent(agent)
+        T = np.asarray(T_map_sensor, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise BagWriteError(f"{self.path}: {a.name} @ {stamp_ns}: T_map_sensor must be a "
+                                f"finite 4x4, got shape {T.shape}")
+        t = self.typestore.types
+        if self.quant_step is not None:
+            points = np.array(points, dtype=np.float32, copy=True)
+            points[:, :3] = np.round(points[:, :3] / self.quant_step) * self.quant_step
+        cf = xyzi_to_cloud_fields(points)
+        PF = t["sensor_msgs/msg/PointField"]
+        cloud = t[CLOUD_TYPE](
+            header=self._header(stamp_ns, a.frame_id), height=cf.height, width=cf.width,
+            fields=[PF(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
+                    for f in cf.fields],
+            is_bigendian=cf.is_bigendian, point_step=cf.point_step, row_step=cf.row_step,
+            data=np.frombuffer(cf.data, dtype=np.uint8), is_dense=cf.is_dense)
+        self._put(a.points_topic, CLOUD_TYPE, stamp_ns, cloud)
+        tr, q = se3_to_tq(T)
+        P, Pt, Q = (t["geometry_msgs/msg/Pose"], t["geometry_msgs/msg/Point"],
+                    t["geometry_msgs/msg/Quaternion"])
+        pose = P(position=Pt(x=tr[0], y=tr[1], z=tr[2]),
+                 orientation=Q(x=q[0], y=q[1], z=q[2], w=q[3]))
+        self._put(a.pose_topic, POSE_TYPE, stamp_ns,
+                  t[POSE_TYPE](header=self._header(stamp_ns, MAP_FRAME), pose=pose))
+        if self.write_tf:
+            V = t["geometry_msgs/msg/Vector3"]
+            tf = t["geometry_msgs/msg/TransformStamped"](
+                header=self._header(stamp_ns, MAP_FRAME), child_frame_id=a.frame_id,
+                transform=t["geometry_msgs/msg/Transform"](
+                    translation=V(x=tr[0], y=tr[1], z=tr[2]),
+                    rotation=Q(x=q[0], y=q[1], z=q[2], w=q[3])))
+            self._put(TF_TOPIC, TF_TYPE, stamp_ns, t[TF_TYPE](transforms=[tf]))
+
+    def write_ground_truth(self, stamp_ns: int, boxes: np.ndarray, ids: Sequence[Any],
+                           classes: Sequence[str]) -> None:
+        """All GT objects of a frame in ``map`` (id = stable object id, score 1)."""
+        msg = boxes_to_rosbags_msg(self.typestore, stamp_ns, MAP_FRAME, boxes,
+                                   scores=np.ones(len(ids)), classes=classes, ids=ids)
+        self._put(GT_TOPIC, DETECTIONS_TYPE, stamp_ns, msg)
+
+    def write_detections(self, ego: str, stamp_ns: int, boxes: np.ndarray, scores: Any,
+                         classes: Sequence[str] | None = None, ids: Sequence[Any] | None = None,
+                         frame_id: str | None = None) -> None:
+        """Detections of ``ego`` on ``/<ego>/detections`` (ego sensor frame by default)."""
+        a = self._agent(ego)
+        msg = boxes_to_rosbags_msg(self.typestore, stamp_ns, frame_id or a.frame_id, boxes,
+                                   scores=scores, classes=classes, ids=ids)
+        self._put(detections_topic(a.name), DETECTIONS_TYPE, stamp_ns, msg)
+
+    def write_raw(self, topic: str, msgtype: str, stamp_ns: int, cdr_bytes: bytes | memoryview,
+                  msgdef: str | None = None, rihs01: str | None = None) -> None:
+        """Already serialized CDR (e.g. from an rclpy raw subscription) at log time ``stamp_ns``."""
+        if self._agents_pending and topic != AGENTS_TOPIC:
+            self.write_agents(stamp_ns)
+        self._writer.write(self._conn(topic, msgtype, msgdef, rihs01), int(stamp_ns),
+                           bytes(cdr_bytes))
+        self.counts[topic] = self.counts.get(topic, 0) + 1

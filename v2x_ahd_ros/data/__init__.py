@@ -1,0 +1,1 @@
+"""Training view (numpy) and PyTorch dataset."""

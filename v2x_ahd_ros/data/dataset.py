@@ -1,0 +1,144 @@
+"""PyTorch map-style Dataset over a FrameIndex, and collate into a typed CoopBatch.
+
+Items are read lazily: each ``__getitem__`` reads one frame through the bag's chunk index (only
+the chunks of that frame), with a small LRU of BagReader objects; whole bags are never loaded.
+Grid clipping of points is left to the pillarizer.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from v2x_ahd_ros.bag.reader import BagReader
+from v2x_ahd_ros.config import GridSpec
+from v2x_ahd_ros.data.view import CoopSample, EgoSpec, FrameIndex, build_sample
+
+__all__ = ["CoopBatch", "CoopDataset", "collate"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class CoopBatch:
+    points: torch.Tensor                 # (P, 5) float32: flattened batch-agent index, x, y, z, i
+    record_len: torch.Tensor             # (B,) int64: agents per sample
+    T_ego_agent: torch.Tensor            # (sum A, 4, 4) float32
+    fused_points: torch.Tensor           # (Q, 5) float32: batch index, x, y, z, i
+    gt_boxes: list[torch.Tensor]         # B x (K_b, 7) float32, ego frame
+    gt_ids: list[torch.Tensor]           # B x (K_b,) int64
+    agent_types: torch.Tensor            # (sum A,) int64
+    scenario: list[str] = field(default_factory=list)
+    stamp_ns: list[int] = field(default_factory=list)
+    ego: list[str] = field(default_factory=list)
+    agents: list[list[str]] = field(default_factory=list)
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.record_len.shape[0])
+
+    def to(self, device: torch.device | str) -> CoopBatch:
+        return CoopBatch(
+            points=self.points.to(device), record_len=self.record_len.to(device),
+            T_ego_agent=self.T_ego_agent.to(device), fused_points=self.fused_points.to(device),
+            gt_boxes=[b.to(device) for b in self.gt_boxes],
+            gt_ids=[i.to(device) for i in self.gt_ids],
+            agent_types=self.agent_types.to(device), scenario=self.scenario,
+            stamp_ns=self.stamp_ns, ego=self.ego, agents=self.agents)
+
+
+def _with_index(parts: Sequence[np.ndarray]) -> torch.Tensor:
+    """Concatenate (N_k, 4) arrays into (sum N_k, 5) with k in column 0 (vectorized)."""
+    if not parts:
+        return torch.zeros((0, 5), dtype=torch.float32)
+    sizes = np.array([p.shape[0] for p in parts])
+    out = np.empty((int(sizes.sum()), 5), dtype=np.float32)
+    out[:, 0] = np.repeat(np.arange(len(parts), dtype=np.float32), sizes)
+    out[:, 1:] = np.concatenate([np.asarray(p, np.float32).reshape(-1, 4) for p in parts])
+    return torch.from_numpy(out)
+
+
+def collate(samples: Sequence[CoopSample | None]) -> CoopBatch:
+    """CoopSamples -> CoopBatch. ``None`` items (unreadable frames) are dropped with a warning."""
+    good = [s for s in samples if s is not None]
+    if len(good) < len(samples):
+        log.warning("collate: dropped %d unreadable sample(s) of %d", len(samples) - len(good),
+                    len(samples))
+    if not good:
+        raise ValueError("collate: no readable sample in the batch")
+    clouds = [c for s in good for c in s.clouds]
+    return CoopBatch(
+        points=_with_index(clouds),
+        record_len=torch.tensor([len(s.agents) for s in good], dtype=torch.int64),
+        T_ego_agent=torch.from_numpy(
+            np.concatenate([s.T_ego_agent for s in good]).astype(np.float32)),
+        fused_points=_with_index([s.fused for s in good]),
+        gt_boxes=[torch.from_numpy(np.asarray(s.gt_boxes, np.float32).reshape(-1, 7))
+                  for s in good],
+        gt_ids=[torch.from_numpy(np.asarray(s.gt_ids, np.int64).reshape(-1)) for s in good],
+        agent_types=torch.tensor([t for s in good for t in s.agent_types], dtype=torch.int64),
+        scenario=[s.scenario for s in good], stamp_ns=[int(s.stamp_ns) for s in good],
+        ego=[s.ego for s in good], agents=[list(s.agents) for s in good])
+
+
+class CoopDataset(Dataset):
+    """Map-style dataset of CoopSamples, one per (bag, stamp, ego) of a FrameIndex.
+
+    ``index`` may be a FrameIndex or bag paths (indexed here with ``egos``). ``transform`` is an
+    optional callable CoopSample -> CoopSample (augmentation), applied after reading.
+    """
+
+    def __init__(self, index: FrameIndex | Sequence[str | Path] | str | Path, grid: GridSpec,
+                 comm_range: float = 70.0, max_agents: int = 5, egos: EgoSpec = "vehicles",
+                 transform: Callable[[CoopSample], CoopSample] | None = None,
+                 max_open: int = 4, min_box_points: int = 0) -> None:
+        self.index = index if isinstance(index, FrameIndex) else FrameIndex.build(index, egos)
+        self.grid = grid
+        self.comm_range = float(comm_range)
+        self.max_agents = int(max_agents)
+        self.transform = transform
+        self.max_open = max(1, int(max_open))
+        self.min_box_points = int(min_box_points)
+        self._readers: OrderedDict[str, BagReader] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _reader(self, bag: str) -> BagReader:
+        r = self._readers.get(bag)
+        if r is None:
+            r = BagReader(bag)
+            self._readers[bag] = r
+            while len(self._readers) > self.max_open:
+                self._readers.popitem(last=False)
+        else:
+            self._readers.move_to_end(bag)
+        return r
+
+    def __getitem__(self, i: int) -> CoopSample | None:
+        key = self.index[i]
+        reader = self._reader(key.bag)
+        frame = reader.frame_at(key.stamp_ns, key.log_range)
+        sample = None
+        if frame is not None:
+            sample = build_sample(frame, reader.agents, key.ego, self.grid, self.comm_range,
+                                  self.max_agents, reader.name, self.min_box_points)
+        if sample is None:
+            log.warning("%s: stamp %d ego %s: frame unreadable now (it was indexed); item %d "
+                        "yields None (collate drops it)", key.bag, key.stamp_ns, key.ego, i)
+            return None
+        return self.transform(sample) if self.transform is not None else sample
+
+    def __getstate__(self) -> dict[str, Any]:
+        # DataLoader workers get a fresh reader cache (readers hold per-process state).
+        d = self.__dict__.copy()
+        d["_readers"] = OrderedDict()
+        return d
