@@ -1,0 +1,297 @@
+"""Scene generator: determinism, ray-cast occlusion, ground truth, sensor limits, lanes, bags."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from v2x_ahd_ros.bag.layout import AGENT_INFRASTRUCTURE
+from v2x_ahd_ros.sim import PRESETS, NoiseConfig, Scenario, ScenarioConfig, Scene, cast
+from v2x_ahd_ros.sim.recipes import SAMPLES, SPLITS, split_configs
+from v2x_ahd_ros.sim.roads import rects_overlap
+from v2x_ahd_ros.sim.world import Clutter
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = PRESETS["tiny"]
+SMALL = replace(PRESETS["vehicle32"], name="small", azimuth_res_deg=0.8)
+
+
+def _cfg(**kw: object) -> ScenarioConfig:
+    base: dict[str, object] = dict(seed=5, layout="cross", n_frames=3, n_vehicles=25, n_cavs=2,
+                                   n_rsus=1, vehicle_sensor=SMALL, rsu_sensor=TINY)
+    base.update(kw)
+    return ScenarioConfig(**base)  # type: ignore[arg-type]
+
+
+def _frames(cfg: ScenarioConfig) -> tuple[Scenario, list]:
+    sc = Scenario(cfg)
+    return sc, list(sc.frames())
+
+
+def _pose(x: float, y: float, yaw: float, z: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, z], [0, 0, 0, 1]], dtype=np.float64)
+
+
+def _in_box(points_map: np.ndarray, box: np.ndarray, grow: float) -> np.ndarray:
+    c, s = np.cos(box[6]), np.sin(box[6])
+    d = points_map[:, :3] - box[:3]
+    u, v = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    return ((np.abs(u) <= box[3] / 2 + grow) & (np.abs(v) <= box[4] / 2 + grow)
+            & (np.abs(d[:, 2]) <= box[5] / 2 + grow))
+
+
+def _to_map(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return p[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+# -- determinism ------------------------------------------------------------------------------
+def test_same_seed_identical_different_seed_differs() -> None:
+    _, a = _frames(_cfg())
+    _, b = _frames(_cfg())
+    _, c = _frames(_cfg(seed=6))
+    for fa, fb in zip(a, b, strict=False):
+        assert fa.stamp_ns == fb.stamp_ns
+        for k in fa.points:
+            assert fa.points[k].tobytes() == fb.points[k].tobytes()
+            assert np.array_equal(fa.poses[k], fb.poses[k])
+        assert np.array_equal(fa.gt_boxes, fb.gt_boxes) and np.array_equal(fa.gt_ids, fb.gt_ids)
+    assert a[0].points["cav_0"].tobytes() != c[0].points["cav_0"].tobytes()
+    assert not np.array_equal(a[0].poses["cav_0"], c[0].poses["cav_0"])
+
+
+def test_sensor_model_does_not_change_traffic() -> None:
+    """World and sensors draw from separate streams of one seed: a lighter sensor, same scene."""
+    sa, fa = _frames(_cfg())
+    sb, fb = _frames(_cfg(vehicle_sensor=TINY))
+    assert np.array_equal(sa.traffic.s, sb.traffic.s)
+    assert np.array_equal(fa[-1].poses["cav_1"], fb[-1].poses["cav_1"])
+    assert len(fb[0].points["cav_0"]) < len(fa[0].points["cav_0"])
+
+
+# -- ray casting ------------------------------------------------------------------------------
+def _wall_scene(with_box: bool) -> Scene:
+    boxes = [[25.0, 0.0, 5.0, 1.0, 60.0, 10.0, 0.0]]        # a wall across the view at x = 25
+    if with_box:
+        boxes.append([10.0, 0.0, 1.5, 2.0, 2.0, 3.0, 0.3])   # a 2 m cube-ish box at x = 10
+    return Scene(boxes=np.asarray(boxes), box_refl=np.full(len(boxes), 0.5))
+
+
+def test_occlusion_first_hit_wins() -> None:
+    sensor = replace(PRESETS["vehicle64"], azimuth_res_deg=0.5, dropout=0.0)
+    T = _pose(0.0, 0.0, 0.0, 1.8)
+    open_ = cast(sensor, T, _wall_scene(False), np.random.default_rng(0)).points
+    occl = cast(sensor, T, _wall_scene(True), np.random.default_rng(0)).points
+
+    def shadow(p: np.ndarray) -> np.ndarray:
+        # rays through the box's core that, without the box, would reach the wall (not the
+        # ground): above the ground line at 24 m, below the box top
+        az = np.arctan2(p[:, 1], p[:, 0])
+        el = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
+        return (np.abs(az) < 0.04) & (el > np.arctan2(0.1 - 1.8, 24.0)) & (el < np.arctan2(
+            2.8 - 1.8, 11.0))
+
+    s_open, s_occl = shadow(open_), shadow(occl)
+    assert s_open.sum() > 20 and s_occl.sum() > 20
+    assert open_[s_open, 0].min() > 24.0                   # without the box: the wall
+    assert occl[s_occl, 0].max() < 11.5                     # with it: never anything behind it
+    assert np.abs(occl[s_occl, 0]).min() > 8.5
+
+
+def test_hidden_vehicle_not_in_gt_visible_one_is() -> None:
+    cfg = _cfg(layout="straight", n_vehicles=3, n_cavs=1, n_rsus=0, n_frames=1,
+               vehicle_sensor=replace(SMALL, dropout=0.0))
+    sc = Scenario(cfg)
+    tr = sc.traffic
+    assert tr.cav[0] and len(tr.s) == 3
+    tr.route[:] = tr.route[0]
+    s0 = float(tr.s[0])
+    tr.s[:] = [s0, s0 - 20.0, s0 + 40.0]                    # ego, one behind, one far ahead
+    xy, yaw = sc.net.pose(tr.route, tr.s)
+    ahead = xy[0] + 15.0 * np.array([np.cos(yaw[0]), np.sin(yaw[0])])
+    building = np.array([[ahead[0], ahead[1], 6.0, 4.0, 50.0, 12.0, yaw[0]]])
+    sc.clutter = Clutter(boxes=building, box_refl=np.array([0.4]), box_kind=["building"])
+    fr = next(sc.frames())
+    visible, hidden = int(tr.ids[1]), int(tr.ids[2])
+    assert visible in fr.gt_ids.tolist()
+    assert hidden not in fr.gt_ids.tolist()
+    assert int(tr.ids[0]) not in fr.gt_ids.tolist()        # single agent: never sees itself
+    # without the building the hidden one is seen
+    sc2 = Scenario(cfg)
+    sc2.traffic.route[:] = sc2.traffic.route[0]
+    sc2.traffic.s[:] = [s0, s0 - 20.0, s0 + 40.0]
+    sc2.clutter = Clutter()
+    assert int(sc2.traffic.ids[2]) in next(sc2.frames()).gt_ids.tolist()
+
+
+def test_ranges_fov_dtype_and_no_self_hits() -> None:
+    sc, frames = _frames(_cfg(n_frames=2))
+    for fr in frames:
+        for a in sc.agents:
+            p = fr.points[a.name]
+            s = a.sensor
+            assert p.dtype == np.float32 and p.ndim == 2 and p.shape[1] == 4 and len(p) > 100
+            r = np.linalg.norm(p[:, :3], axis=1)
+            assert r.max() <= s.max_range + 0.2 and r.min() >= s.min_range - 0.2
+            el = np.degrees(np.arcsin(p[:, 2] / r))
+            assert el.min() >= s.fov_down_deg - 0.5 and el.max() <= s.fov_up_deg + 0.5
+            assert 0.0 <= p[:, 3].min() and p[:, 3].max() <= 1.0
+            if a.vehicle >= 0:   # nothing inside the own body (sensor frame, ground at -h)
+                d = sc.traffic.dims[a.vehicle]
+                own = ((np.abs(p[:, 0]) < d[0] / 2 - 0.05) & (np.abs(p[:, 1]) < d[1] / 2 - 0.05)
+                       & (p[:, 2] > -a.sensor_height + 0.1) & (p[:, 2] < d[2] - a.sensor_height))
+                assert not own.any()
+
+
+# -- ground truth -----------------------------------------------------------------------------
+def test_gt_only_hit_vehicles_stable_ids() -> None:
+    sc, frames = _frames(_cfg(n_frames=4, min_points=1))
+    prev: dict[int, np.ndarray] = {}
+    n_checked = 0
+    for fr in frames:
+        assert len(fr.gt_ids) == len(set(fr.gt_ids.tolist())) > 0
+        assert set(fr.gt_classes) <= {"car", "van", "truck", "bus"}
+        cloud = np.vstack([_to_map(fr.true_poses[a], fr.points[a]) for a in fr.points])
+        for box, oid, n in zip(fr.gt_boxes, fr.gt_ids, fr.gt_points, strict=False):
+            inside = _in_box(cloud, box, 0.15).sum()
+            assert inside >= 1 and n >= 1
+            if oid in prev:   # same id = same vehicle: same size, moved < 2 m in 0.1 s
+                assert np.allclose(prev[oid][3:6], box[3:6])
+                assert np.hypot(*(prev[oid][:2] - box[:2])) < 2.0
+                n_checked += 1
+            prev[int(oid)] = box
+    assert n_checked > 10
+
+
+def test_vehicles_not_in_gt_have_no_points() -> None:
+    cfg = _cfg(n_frames=1)
+    sc = Scenario(cfg)
+    boxes = sc.traffic.boxes()[sc.traffic.active]
+    ids = sc.traffic.ids[sc.traffic.active]
+    fr = next(sc.frames())
+    cloud = np.vstack([_to_map(fr.true_poses[a], fr.points[a]) for a in fr.points])
+    missing = [b for b, i in zip(boxes, ids, strict=False) if i not in fr.gt_ids]
+    assert missing, "scenario too small to have an unseen vehicle"
+    for b in missing:
+        assert _in_box(cloud, b, -0.1).sum() == 0
+
+
+def test_min_points_threshold_shrinks_gt() -> None:
+    _, f1 = _frames(_cfg(n_frames=1, min_points=1))
+    _, f50 = _frames(_cfg(n_frames=1, min_points=50))
+    assert set(f50[0].gt_ids.tolist()) < set(f1[0].gt_ids.tolist())
+
+
+# -- world ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("layout", ["cross", "tjunction", "straight"])
+def test_vehicles_stay_on_lanes_without_overlap(layout: str) -> None:
+    sc = Scenario(_cfg(layout=layout, n_vehicles=40, n_frames=60, n_rsus=0))
+    tr, net = sc.traffic, sc.net
+    moved = np.zeros(len(tr.s))
+    for _ in range(60):
+        s_before, ids_before = tr.s.copy(), tr.ids.copy()
+        tr.step()
+        moved += np.where(tr.ids == ids_before, tr.s - s_before, 0.0)
+        b = tr.boxes()[tr.active]
+        assert net.distance_to_routes(b[:, :2]).max() < 1.5      # on a route polyline
+        ov = rects_overlap(b[:, [0, 1, 3, 4, 6]], b[:, [0, 1, 3, 4, 6]])
+        np.fill_diagonal(ov, False)
+        assert not ov.any()
+    assert (moved > 5.0).mean() > 0.4                            # traffic actually flows
+    sizes = tr.dims
+    car = tr.cls == 0
+    assert (sizes[car, 0] >= 3.8).all() and (sizes[car, 0] <= 5.0).all()
+    assert len(set(tr.cls.tolist())) >= 2
+
+
+def test_rsu_height_and_type() -> None:
+    sc = Scenario(_cfg(n_rsus=2, n_frames=1))
+    rsus = [a for a in sc.agents if a.name.startswith("rsu_")]
+    assert [a.name for a in rsus] == ["rsu_0", "rsu_1"]
+    infos = {i.name: i for i in sc.agent_infos()}
+    fr = next(sc.frames())
+    for a in rsus:
+        assert 4.0 <= a.sensor_height <= 6.0
+        assert infos[a.name].agent_type == AGENT_INFRASTRUCTURE
+        assert fr.poses[a.name][2, 3] == pytest.approx(a.sensor_height)
+        # mounted off the road, near the junction
+        assert np.hypot(*fr.poses[a.name][:2, 3]) < 40.0
+        assert fr.points[a.name][:, 2].min() < -a.sensor_height + 0.3  # sees the ground
+
+
+# -- robustness options -----------------------------------------------------------------------
+def test_localization_noise_moves_pose_not_points() -> None:
+    _, clean = _frames(_cfg(n_frames=2))
+    _, noisy = _frames(_cfg(n_frames=2, noise=NoiseConfig(loc_xy_std=0.5, loc_yaw_std_deg=1.0)))
+    for fc, fn in zip(clean, noisy, strict=False):
+        for k in fc.points:
+            assert fc.points[k].tobytes() == fn.points[k].tobytes()
+            assert np.array_equal(fc.true_poses[k], fn.true_poses[k])
+            assert not np.allclose(fn.poses[k], fn.true_poses[k])
+            assert np.abs(fn.poses[k][:2, 3] - fn.true_poses[k][:2, 3]).max() < 3.0
+
+
+def test_latency_delays_non_ego_agents() -> None:
+    _, base = _frames(_cfg(n_frames=4))
+    _, lat = _frames(_cfg(n_frames=2, noise=NoiseConfig(latency_frames=2)))
+    for f, fr in enumerate(lat):
+        assert fr.sweep_stamps["cav_0"] == fr.stamp_ns
+        assert fr.sweep_stamps["cav_1"] == fr.stamp_ns - 2 * 100_000_000
+        # the world runs 2 frames ahead; the ego is current, the others are 2 frames old
+        assert np.array_equal(fr.true_poses["cav_0"], base[f + 2].true_poses["cav_0"])
+        assert np.array_equal(fr.true_poses["cav_1"], base[f].true_poses["cav_1"])
+
+
+# -- bags and the command line ----------------------------------------------------------------
+def test_bag_written_and_read_back(tmp_path: Path) -> None:
+    from v2x_ahd_ros.bag.reader import BagReader
+    from v2x_ahd_ros.sim import write_scenario
+
+    cfg = _cfg(n_frames=3)
+    sc = Scenario(cfg)
+    frames = list(Scenario(cfg).frames())
+    counts = write_scenario(tmp_path / "bag", sc)
+    assert counts["frames"] == 3
+    r = BagReader(tmp_path / "bag")
+    assert [a.name for a in r.agents] == ["cav_0", "cav_1", "rsu_0"]
+    got = list(r.frames())
+    assert len(got) == 3
+    for g, f in zip(got, frames, strict=False):
+        assert g.stamp_ns == f.stamp_ns
+        for k in f.points:
+            assert np.array_equal(g.clouds[k], f.points[k])
+            assert np.allclose(g.poses[k], f.poses[k], atol=1e-9)
+        assert np.array_equal(np.sort(g.gt_ids), np.sort(f.gt_ids))
+        order = np.argsort(f.gt_ids)
+        gorder = np.argsort(g.gt_ids)
+        assert np.allclose(g.gt_boxes[gorder, :6], f.gt_boxes[order, :6], atol=1e-4)
+    assert not r.stats.errors
+
+
+def test_cli_generate_and_recipes(tmp_path: Path) -> None:
+    out = tmp_path / "scene"
+    res = subprocess.run([sys.executable, "-m", "v2x_ahd_ros.sim.cli", "generate", "--out",
+                          str(out), "--seed", "3", "--layout", "tjunction", "--frames", "2",
+                          "--cavs", "2", "--rsus", "1", "--vehicle-sensor", "tiny",
+                          "--rsu-sensor", "tiny"], capture_output=True, text=True, cwd=REPO,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert (out / "metadata.yaml").exists() and "points/sweep" in res.stdout
+    bad = subprocess.run([sys.executable, "-m", "v2x_ahd_ros.sim.cli", "generate", "--out",
+                          str(tmp_path / "x"), "--cavs", "9"], capture_output=True, text=True,
+                         cwd=REPO, timeout=60)
+    assert bad.returncode == 2 and "n_cavs" in bad.stderr
+    # recipe: disjoint seeds across splits, every layout type in every split
+    seeds = {sp: {c.seed for _, c in split_configs(sp)} for sp in SPLITS}
+    assert not (seeds["train"] & seeds["val"]) and not (seeds["train"] & seeds["test"])
+    assert not (seeds["val"] & seeds["test"])
+    for sp in SPLITS:
+        assert {c.layout for _, c in split_configs(sp)} == {"cross", "tjunction", "straight"}
+    test_seeds = seeds["test"]
+    demo = dict(SAMPLES)["sample_test_000"]
+    assert demo.seed in test_seeds and demo.seed not in seeds["train"]

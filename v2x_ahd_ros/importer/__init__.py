@@ -1,0 +1,1 @@
+"""Importers of public cooperative-perception datasets into the project's bag layout."""
