@@ -1,0 +1,254 @@
+"""v2x-ahd-launch and its Launcher class with real processes.
+
+Mechanics (log forwarding, readiness from the ROS graph, SIGINT -> SIGTERM escalation, a dying
+node) are exercised with a tiny real rclpy node written to a temp dir, which starts in about a
+second; the CLI is exercised with the real encoder/fusion nodes on a tiny random-init checkpoint.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from v2x_ahd_ros.tools import ros_environment
+from v2x_ahd_ros.tools.launch import Launcher, NodeDied, NodeSpec, node_specs_for_bag
+
+REPO = Path(__file__).resolve().parents[1]
+
+STUB = textwrap.dedent('''
+    """A minimal real node: echoes /<ns>/in to /<ns>/out; behaviour set by parameters."""
+    import signal, sys, time
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from std_msgs.msg import String
+
+    def main():
+        rclpy.init(args=sys.argv)
+        node = rclpy.create_node("stub_node")
+        die_after = node.declare_parameter("die_after", 0.0).value
+        if node.declare_parameter("stubborn", False).value:   # after rclpy's own handlers
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        pub = node.create_publisher(String, "out", 10)
+        node.create_subscription(String, "in", lambda m: pub.publish(m), 10)
+        print("stub up", node.get_namespace(), flush=True)
+        t0 = time.monotonic()
+        try:
+            while rclpy.ok():
+                rclpy.spin_once(node, timeout_sec=0.05)
+                if die_after and time.monotonic() - t0 > die_after:
+                    print("stub dying on purpose", flush=True)
+                    sys.exit(3)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        print("stub clean exit", flush=True)
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+    main()
+''')
+
+
+def _domain(offset: int) -> int:
+    return 120 + (os.getpid() * 7 + 50 + offset) % 100
+
+
+@pytest.fixture
+def stub_env(tmp_path: Path) -> dict[str, str]:
+    (tmp_path / "stub_node.py").write_text(STUB)
+    env = ros_environment(for_child=True)
+    env["PYTHONPATH"] = os.pathsep.join([str(tmp_path), str(REPO), env.get("PYTHONPATH", "")])
+    return env
+
+
+def _stub(label: str, ns: str, **params: object) -> NodeSpec:
+    return NodeSpec(label=label, module="stub_node", namespace=ns, node_name="stub_node",
+                    params=dict(params), publishes=(f"{ns}/out",), subscribes=(f"{ns}/in",))
+
+
+class _Lines:
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, line: str) -> None:
+        with self.lock:
+            self.lines.append(line)
+
+    def text(self) -> str:
+        with self.lock:
+            return "\n".join(self.lines)
+
+
+def test_launcher_ready_forwards_logs_and_stops_cleanly(stub_env: dict[str, str]) -> None:
+    log = _Lines()
+    # c must subscribe to a topic of a: true only once its input is remapped to a's output.
+    unlinked = NodeSpec(label="stub c", module="stub_node", namespace="/c",
+                        node_name="stub_node", listens_to=("stub a",), publishes=("/c/out",))
+    specs = [_stub("stub a", "/a"), _stub("stub b", "/b"), unlinked]
+    launcher = Launcher(specs, domain_id=_domain(0), env=stub_env, log=log)
+    launcher.start()
+    try:
+        with pytest.raises(TimeoutError, match="stub c: not yet subscribed to any topic of"):
+            launcher.wait_ready(timeout=5.0)
+    finally:
+        codes = launcher.stop(grace=5.0)
+    assert codes == {"stub a": 0, "stub b": 0, "stub c": 0}, log.text()
+    text = log.text()
+    assert "[stub a] stub up /a" in text and "[stub b] stub up /b" in text
+    assert "[stub a] stub clean exit" in text       # SIGINT reached rclpy: orderly shutdown
+
+    log2 = _Lines()
+    specs[2] = NodeSpec(label="stub c", module="stub_node", namespace="/c",
+                        node_name="stub_node", listens_to=("stub a",), publishes=("/c/out",),
+                        extra_args=("-r", "in:=/a/out"))
+    launcher = Launcher(specs, domain_id=_domain(1), env=stub_env, log=log2)
+    launcher.start()
+    try:
+        waited = launcher.wait_ready(timeout=30.0)
+    finally:
+        codes = launcher.stop(grace=5.0)
+    assert waited < 30.0
+    assert set(codes.values()) == {0}, log2.text()
+
+
+def test_launcher_escalates_sigint_sigterm_sigkill(stub_env: dict[str, str]) -> None:
+    log = _Lines()
+    launcher = Launcher([_stub("stubborn", "/s", stubborn=True), _stub("polite", "/p")],
+                        domain_id=_domain(2), env=stub_env, log=log)
+    launcher.start()
+    launcher.wait_ready(timeout=30.0)
+    t0 = time.monotonic()
+    codes = launcher.stop(grace=1.0)
+    assert codes == {"stubborn": -signal.SIGKILL, "polite": 0}, log.text()
+    assert time.monotonic() - t0 < 8.0
+    text = log.text()
+    assert "[launch] stubborn still running: sending SIGTERM" in text
+    assert "[launch] stubborn still running: sending SIGKILL" in text
+    assert "polite still running" not in text
+
+
+def test_launcher_reports_a_dying_node(stub_env: dict[str, str]) -> None:
+    log = _Lines()
+    launcher = Launcher([_stub("ok", "/ok"), _stub("dies", "/d", die_after=0.5)],
+                        domain_id=_domain(3), env=stub_env, log=log)
+    launcher.start()
+    try:
+        with pytest.raises(NodeDied) as exc:
+            launcher.wait_ready(timeout=30.0)
+            deadline = time.monotonic() + 10.0     # ready before it died: a later check must
+            while time.monotonic() < deadline:     # catch it
+                launcher.check_alive()
+                time.sleep(0.05)
+    finally:
+        codes = launcher.stop(grace=5.0)
+    assert exc.value.label == "dies" and exc.value.returncode == 3
+    assert "stub dying on purpose" in str(exc.value)
+    assert codes["ok"] == 0
+
+
+# -- the CLI with the real nodes ------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def tiny_bag_and_ckpt(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    from v2x_ahd_ros.bag.writer import ScenarioWriter
+    from v2x_ahd_ros.runtime.testing import make_random_checkpoint, toy_frame
+
+    d = tmp_path_factory.mktemp("launch")
+    frame, infos = toy_frame(seed=1, agents=(("cav_0", 0, 1.8, (0.0, 0.0, 0.0)),
+                                             ("rsu_0", 1, 4.0, (-9.0, -6.0, -0.6))))
+    bag = d / "tiny"
+    with ScenarioWriter(bag, infos) as w:
+        w.write_agents()
+        for a in infos:
+            w.write_sweep(a.name, frame.stamp_ns, frame.clouds[a.name], frame.poses[a.name])
+        w.write_ground_truth(frame.stamp_ns, frame.gt_boxes, frame.gt_ids, frame.gt_classes)
+    ckpt = make_random_checkpoint(d / "tiny.pt")
+    return bag, ckpt
+
+
+def _launch_cli(*args: str, domain: int) -> subprocess.Popen:
+    env = ros_environment(domain_id=domain, for_child=True)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env["PYTHONUNBUFFERED"] = "1"
+    return subprocess.Popen([sys.executable, "-m", "v2x_ahd_ros.tools.launch", *args,
+                             "--domain-id", str(domain)], env=env, cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _pump_until(proc: subprocess.Popen, needle: str, timeout: float
+                ) -> tuple[list[str], threading.Thread]:
+    """Collect the output lines in a thread; return once ``needle`` was printed (or timeout)."""
+    lines: list[str] = []
+    seen = threading.Event()
+
+    def pump() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line.rstrip())
+            if needle in line:
+                seen.set()
+        seen.set()
+
+    thread = threading.Thread(target=pump, daemon=True)
+    thread.start()
+    seen.wait(timeout)
+    return lines, thread
+
+
+def test_specs_for_bag(tiny_bag_and_ckpt: tuple[Path, Path]) -> None:
+    bag, ckpt = tiny_bag_and_ckpt
+    specs = node_specs_for_bag(bag, ckpt, mode="late")
+    assert [s.label for s in specs] == ["encoder cav_0", "encoder rsu_0", "fusion cav_0"]
+    enc = specs[1].command()
+    assert enc[1:3] == ["-m", "v2x_ahd_ros.nodes.encoder_node"]
+    assert "__ns:=/rsu_0" in enc and "sensor_height:=4.0" in enc and "agent_type:=1" in enc
+    fus = specs[2].command()
+    assert "agents:=[cav_0,rsu_0]" in fus and "mode:=late" in fus and "ego_id:=cav_0" in fus
+    with pytest.raises(ValueError, match="not in the bag's agent list"):
+        node_specs_for_bag(bag, ckpt, egos=["cav_9"])
+
+
+def test_launch_cli_real_nodes_sigint_exit_0(tiny_bag_and_ckpt: tuple[Path, Path]) -> None:
+    bag, ckpt = tiny_bag_and_ckpt
+    proc = _launch_cli("--bag", str(bag), "--checkpoint", str(ckpt), "--wait-ready", "150",
+                       domain=_domain(4))
+    lines, pump = _pump_until(proc, "[launch] ready:", 160)
+    text = "\n".join(lines)
+    assert "[launch] ready: 3 nodes" in text, text
+    proc.send_signal(signal.SIGINT)
+    try:
+        rc = proc.wait(timeout=40)
+    finally:
+        proc.kill()
+    pump.join(timeout=5)
+    text = "\n".join(lines)
+    assert rc == 0, text
+    assert "[launch] exit codes: encoder cav_0=0, encoder rsu_0=0, fusion cav_0=0" in text, text
+
+
+def test_launch_cli_exits_nonzero_when_a_node_dies(tiny_bag_and_ckpt: tuple[Path, Path],
+                                                   tmp_path: Path) -> None:
+    bag, _ = tiny_bag_and_ckpt
+    proc = _launch_cli("--bag", str(bag), "--checkpoint", str(tmp_path / "missing.pt"),
+                       domain=_domain(5))
+    lines, pump = _pump_until(proc, "[launch] exit codes:", 120)
+    try:
+        rc = proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    pump.join(timeout=5)
+    text = "\n".join(lines)
+    assert rc != 0, text
+    assert "died (exit code" in text, text
+    # The node's own reason, forwarded with its prefix.
+    assert any(line.startswith(("[encoder ", "[fusion ")) and "missing.pt" in line
+               for line in lines), text

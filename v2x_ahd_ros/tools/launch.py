@@ -1,0 +1,381 @@
+"""v2x-ahd-launch: start the cooperative-perception nodes of a bag's agents as separate processes.
+
+One encoder node per agent of the bag's agent list and one fusion node per chosen ego, each a
+``python -m v2x_ahd_ros.nodes.<node>`` child in namespace ``/<agent>``, all with the same ROS
+environment (FastDDS profile, localhost-only discovery, one domain id). Their output is forwarded
+line by line with a ``[encoder cav_0]`` style prefix.
+
+Shutdown (SIGINT/SIGTERM to the launcher, or :meth:`Launcher.stop`): SIGINT to every child, wait
+``grace`` seconds, then SIGTERM, then SIGKILL. A child that dies on its own makes the launcher
+stop the rest and exit non-zero. Children get PR_SET_PDEATHSIG so none outlives a killed launcher.
+
+Library use (the demo):
+
+    with Launcher(specs, domain_id=42) as launcher:
+        launcher.wait_ready(timeout=120)
+        ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from v2x_ahd_ros.tools import configure_ros_environment, repo_root, ros_environment
+
+__all__ = ["CLEAN_EXIT_CODES", "HOUSEKEEPING_TOPICS", "Launcher", "NodeDied", "NodeSpec",
+           "node_specs_for_bag",
+           "main"]
+
+HOUSEKEEPING_TOPICS = frozenset({"/rosout", "/parameter_events"})
+ENCODER_MODULE = "v2x_ahd_ros.nodes.encoder_node"
+FUSION_MODULE = "v2x_ahd_ros.nodes.fusion_node"
+# Exit codes that mean "stopped as asked": 0, killed by / exited after SIGINT or SIGTERM.
+CLEAN_EXIT_CODES = frozenset({0, -signal.SIGINT, -signal.SIGTERM, 130, 143})
+
+
+class NodeDied(RuntimeError):
+    """A launched node exited while it should be running; carries its label and exit code."""
+
+    def __init__(self, label: str, returncode: int, tail: Sequence[str]) -> None:
+        self.label, self.returncode, self.tail = label, returncode, list(tail)
+        last = "\n  ".join(self.tail[-15:]) or "(no output)"
+        super().__init__(f"node '{label}' exited with code {returncode}; last output:\n  {last}")
+
+
+@dataclass
+class NodeSpec:
+    """One child process: ``python -m module --ros-args -r __ns:=namespace -p k:=v ...``."""
+
+    label: str                                   # log prefix, e.g. "encoder cav_0"
+    module: str
+    namespace: str                               # "/cav_0"
+    node_name: str                               # node name inside the namespace
+    params: dict[str, Any] = field(default_factory=dict)
+    params_file: Path | None = None
+    publishes: tuple[str, ...] = ()              # ready once these are advertised by the node
+    subscribes: tuple[str, ...] = ()             # ... and these are subscribed by it
+    listens_to: tuple[str, ...] = ()             # labels of nodes it must subscribe to (links)
+    extra_args: tuple[str, ...] = ()             # more --ros-args (e.g. "-r", "in:=/x")
+
+    def command(self, python: str = sys.executable) -> list[str]:
+        cmd = [python, "-m", self.module, "--ros-args", "-r", f"__ns:={self.namespace}"]
+        if self.params_file is not None:
+            cmd += ["--params-file", str(self.params_file)]
+        for key, value in self.params.items():
+            cmd += ["-p", f"{key}:={_param_literal(value)}"]
+        return cmd + list(self.extra_args)
+
+
+def _param_literal(value: Any) -> str:
+    # -p values are YAML: floats keep a decimal point so a double parameter is never an int.
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(_param_literal(v) for v in value) + "]"
+    return str(value)
+
+
+def _pdeathsig() -> None:
+    # Runs in the child between fork and exec. The signal fires when the *thread* that started
+    # the child ends, so call Launcher.start from a thread that lives as long as the nodes.
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+class _Child:
+    def __init__(self, spec: NodeSpec, proc: subprocess.Popen, sink: Callable[[str], None],
+                 tail_lines: int = 40) -> None:
+        self.spec, self.proc, self.sink = spec, proc, sink
+        self.tail: list[str] = []
+        self._tail_lines = tail_lines
+        self.thread = threading.Thread(target=self._pump, name=f"log {spec.label}", daemon=True)
+        self.thread.start()
+
+    def _pump(self) -> None:
+        assert self.proc.stdout is not None
+        for raw in iter(self.proc.stdout.readline, b""):
+            line = raw.decode(errors="replace").rstrip()
+            self.tail = (self.tail + [line])[-self._tail_lines:]
+            self.sink(f"[{self.spec.label}] {line}")
+
+
+class Launcher:
+    """Starts, watches and stops a set of node processes (see the module docstring)."""
+
+    def __init__(self, specs: Iterable[NodeSpec], *, domain_id: int | None = None,
+                 env: dict[str, str] | None = None, python: str = sys.executable,
+                 log: Callable[[str], None] | None = None, grace: float = 10.0,
+                 graph_node: Any = None) -> None:
+        self.specs = list(specs)
+        labels = [s.label for s in self.specs]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"duplicate node labels {labels}")
+        self.env = ros_environment(env, domain_id=domain_id, for_child=True)
+        self.env.setdefault("PYTHONUNBUFFERED", "1")
+        # glibc malloc thrashes on large tensors on this CPU (see shared notes/compute.md).
+        self.env.setdefault("MALLOC_MMAP_MAX_", "0")
+        self.env.setdefault("MALLOC_TRIM_THRESHOLD_", "100000000000")
+        self.python = python
+        self.grace = grace
+        self._print_lock = threading.Lock()
+        self.log = log or self._print
+        self._graph_node = graph_node
+        self.children: dict[str, _Child] = {}
+
+    def _print(self, line: str) -> None:
+        with self._print_lock:
+            print(line, flush=True)
+
+    # -- life cycle -----------------------------------------------------------------------------
+    def start(self) -> None:
+        for spec in self.specs:
+            cmd = spec.command(self.python)
+            proc = subprocess.Popen(cmd, env=self.env, stdin=subprocess.DEVNULL,
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                    start_new_session=True, preexec_fn=_pdeathsig)
+            self.children[spec.label] = _Child(spec, proc, self.log)
+            self.log(f"[launch] started {spec.label} (pid {proc.pid}): {' '.join(cmd[1:])}")
+
+    def dead(self) -> list[tuple[str, int]]:
+        """Children that have exited: (label, returncode)."""
+        return [(label, c.proc.returncode) for label, c in self.children.items()
+                if c.proc.poll() is not None]
+
+    def check_alive(self) -> None:
+        """Raise :class:`NodeDied` for the first child that exited."""
+        for label, code in self.dead():
+            child = self.children[label]
+            child.thread.join(timeout=1.0)   # collect its last words
+            raise NodeDied(label, code, child.tail)
+
+    def stop(self, grace: float | None = None) -> dict[str, int]:
+        """SIGINT all, wait ``grace`` s, then SIGTERM (and SIGKILL 3 s later). Returns the codes."""
+        grace = self.grace if grace is None else grace
+        for c in self.children.values():
+            if c.proc.poll() is None:
+                c.proc.send_signal(signal.SIGINT)
+        for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 3.0), (None, 3.0)):
+            deadline = time.monotonic() + wait
+            while time.monotonic() < deadline and any(c.proc.poll() is None
+                                                      for c in self.children.values()):
+                time.sleep(0.05)
+            if sig is None:
+                break
+            for c in self.children.values():
+                if c.proc.poll() is None:
+                    self.log(f"[launch] {c.spec.label} still running: sending {sig.name}")
+                    c.proc.send_signal(sig)
+        codes = {}
+        for label, c in self.children.items():
+            c.thread.join(timeout=2.0)
+            codes[label] = c.proc.poll()
+            if c.proc.stdout is not None:
+                c.proc.stdout.close()
+        return codes
+
+    def __enter__(self) -> Launcher:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- readiness ------------------------------------------------------------------------------
+    def wait_ready(self, timeout: float = 120.0, poll: float = 0.2) -> float:
+        """Wait until every node advertises its ``publishes``, subscribes to its ``subscribes``
+        and to a topic of each node in ``listens_to``. Returns the seconds waited.
+
+        Raises :class:`NodeDied` if a node exits meanwhile and TimeoutError naming what is
+        missing otherwise.
+        """
+        own = self._graph_node is None
+        node = self._graph_node
+        if own:
+            import rclpy
+            from rclpy.context import Context
+            from rclpy.signals import SignalHandlerOptions
+
+            context = Context()
+            # Own context, no signal handlers: the caller owns SIGINT (it stops the children).
+            rclpy.init(context=context, domain_id=int(self.env.get("ROS_DOMAIN_ID", "0")),
+                       signal_handler_options=SignalHandlerOptions.NO)
+            node = rclpy.create_node("v2x_ahd_launch_graph", context=context)
+        t0 = time.monotonic()
+        try:
+            while True:
+                self.check_alive()
+                missing = self._missing(node)
+                if not missing:
+                    return time.monotonic() - t0
+                if time.monotonic() - t0 > timeout:
+                    raise TimeoutError(f"nodes not ready after {timeout:.0f} s: "
+                                       + "; ".join(missing))
+                time.sleep(poll)
+        finally:
+            if own:
+                node.destroy_node()
+                rclpy.shutdown(context=context)
+
+    def _missing(self, node: Any) -> list[str]:
+        by_label = {s.label: s for s in self.specs}
+        pubs: dict[str, set[str]] = {}
+        subs: dict[str, set[str]] = {}
+        present = {(ns, name) for name, ns in node.get_node_names_and_namespaces()}
+        missing = []
+        for s in self.specs:
+            if (s.namespace, s.node_name) not in present:
+                missing.append(f"{s.label}: node {s.namespace.rstrip('/')}/{s.node_name} not "
+                               "in the graph")
+                continue
+            pubs[s.label] = {t for t, _ in node.get_publisher_names_and_types_by_node(
+                s.node_name, s.namespace)} - HOUSEKEEPING_TOPICS
+            subs[s.label] = {t for t, _ in node.get_subscriber_names_and_types_by_node(
+                s.node_name, s.namespace)} - HOUSEKEEPING_TOPICS
+        for s in self.specs:
+            if s.label not in pubs:
+                continue
+            lack = [t for t in s.publishes if t not in pubs[s.label]]
+            lack += [t for t in s.subscribes if t not in subs[s.label]]
+            if lack:
+                missing.append(f"{s.label}: topics {lack} not yet advertised/subscribed")
+            for other in s.listens_to:
+                if other in pubs and not (pubs[other] & subs[s.label]):
+                    missing.append(f"{s.label}: not yet subscribed to any topic of "
+                                   f"{by_label[other].label} ({sorted(pubs[other])})")
+        return missing
+
+
+def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequence[str] = (),
+                       mode: str = "intermediate", params_file: str | Path | None = None,
+                       only_agents: Sequence[str] | None = None,
+                       encoder_params: dict[str, Any] | None = None,
+                       fusion_params: dict[str, Any] | None = None) -> list[NodeSpec]:
+    """Encoder per agent of the bag's agent list + fusion node per ego (default: first vehicle).
+
+    ``only_agents`` restricts the agents launched (the egos are always among them). Parameters
+    given to the nodes (names of H7's nodes): encoder ``agent_id, agent_type, sensor_height,
+    mode, checkpoint``; fusion ``ego_id, mode, checkpoint, agents``; plus the extra dicts.
+    """
+    from v2x_ahd_ros.bag.reader import BagReader
+
+    agents = BagReader(bag).agents
+    names = [a.name for a in agents]
+    if not egos:
+        vehicles = [a.name for a in agents if a.is_vehicle]
+        if not vehicles:
+            raise ValueError(f"{bag}: no vehicle in the agent list {names} to act as ego")
+        egos = [vehicles[0]]
+    unknown = [e for e in list(egos) + list(only_agents or []) if e not in names]
+    if unknown:
+        raise ValueError(f"{bag}: agent(s) {unknown} not in the bag's agent list {names}")
+    if only_agents is not None:
+        keep = set(only_agents) | set(egos)
+        agents = [a for a in agents if a.name in keep]
+        names = [a.name for a in agents]
+    ckpt = str(Path(checkpoint).resolve())
+    pfile = None if params_file is None else Path(params_file).resolve()
+    specs = []
+    for a in agents:
+        specs.append(NodeSpec(
+            label=f"encoder {a.name}", module=ENCODER_MODULE, namespace=f"/{a.name}",
+            node_name="encoder_node", params_file=pfile,
+            params={"agent_id": a.name, "agent_type": int(a.agent_type),
+                    "sensor_height": float(a.sensor_height), "mode": mode,
+                    "checkpoint": ckpt, **(encoder_params or {})},
+            subscribes=(a.points_topic,)))
+    for ego in egos:
+        specs.append(NodeSpec(
+            label=f"fusion {ego}", module=FUSION_MODULE, namespace=f"/{ego}",
+            node_name="fusion_node", params_file=pfile,
+            params={"ego_id": ego, "mode": mode, "checkpoint": ckpt, "agents": names,
+                    **(fusion_params or {})},
+            publishes=(f"/{ego}/detections",),
+            listens_to=tuple(f"encoder {n}" for n in names)))
+    return specs
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="v2x-ahd-launch", description=__doc__.split("\n\n")[0])
+    p.add_argument("--bag", type=Path, required=True, help="bag whose agent list is launched")
+    p.add_argument("--checkpoint", type=Path, required=True, help="model checkpoint (.pt)")
+    p.add_argument("--egos", nargs="+", default=[], metavar="AGENT",
+                   help="agents that run a fusion node (default: the first vehicle)")
+    p.add_argument("--mode", choices=("intermediate", "late", "early"), default="intermediate")
+    default_params = repo_root() / "config" / "nodes.yaml"
+    p.add_argument("--params", type=Path, default=default_params if default_params.is_file()
+                   else None, help="ROS parameter file for all nodes (default config/nodes.yaml)")
+    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: env)")
+    p.add_argument("--wait-ready", type=float, nargs="?", const=120.0, default=None, metavar="S",
+                   help="wait (up to S s, default 120) until every node's topics exist, then "
+                        "print 'ready'; exit non-zero if they do not come up")
+    p.add_argument("--grace", type=float, default=10.0,
+                   help="seconds between SIGINT and SIGTERM at shutdown")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    configure_ros_environment(args.domain_id)
+    if not args.checkpoint.is_file():
+        print(f"v2x-ahd-launch: warning: checkpoint {args.checkpoint} does not exist (the nodes "
+              "will fail to load it)", file=sys.stderr)
+    try:
+        specs = node_specs_for_bag(args.bag, args.checkpoint, egos=args.egos, mode=args.mode,
+                                   params_file=args.params)
+    except (OSError, ValueError, RuntimeError) as e:
+        print(f"v2x-ahd-launch: {e}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    launcher = Launcher(specs, domain_id=args.domain_id, grace=args.grace)
+    launcher.start()
+    try:
+        rc = _supervise(launcher, stop, args.wait_ready, len(specs))
+    finally:
+        codes = launcher.stop()
+    launcher.log("[launch] exit codes: " + ", ".join(f"{k}={v}" for k, v in codes.items()))
+    if rc == 0 and any(v not in CLEAN_EXIT_CODES for v in codes.values()):
+        rc = 1    # a node failed while shutting down
+    return rc
+
+
+def _supervise(launcher: Launcher, stop: threading.Event, wait_ready: float | None,
+               n_nodes: int) -> int:
+    """Run until ``stop`` (0) or until a node dies (its exit code, at least 1)."""
+    if wait_ready is not None:
+        try:
+            waited = launcher.wait_ready(timeout=wait_ready)
+        except NodeDied as e:
+            launcher.log(f"[launch] {e}")
+            return e.returncode or 1
+        except TimeoutError as e:
+            launcher.log(f"[launch] {e}")
+            return 1
+        launcher.log(f"[launch] ready: {n_nodes} nodes after {waited:.1f} s")
+    while not stop.wait(0.2):
+        died = launcher.dead()
+        if died:
+            label, code = died[0]
+            launcher.children[label].thread.join(timeout=1.0)
+            launcher.log(f"[launch] node '{label}' died (exit code {code}); stopping all")
+            return code or 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
