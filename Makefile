@@ -13,8 +13,8 @@ SETUP_INPUTS := requirements.txt constraints.txt setup.py setup.cfg package.xml 
 # Per-test time limit (s) for make test; the whole suite must stay < 15 min on 2 cores.
 PYTEST_TIMEOUT ?= 300
 PYTEST_ARGS ?=
-# make bags: arguments for v2x-ahd-sim (defined by the generator; see bags/README.md).
-BAGS_ARGS ?=
+# make bags: arguments for v2x-ahd-sim (see bags/README.md).
+BAGS_ARGS ?= samples --out bags --force
 
 .PHONY: help venv test demo lint bags clean-venv constraints
 
@@ -36,13 +36,10 @@ $(STAMP): $(SETUP_INPUTS)
 test: venv
 	$(PY) -m pytest -q -p no:cacheprovider --timeout=$(PYTEST_TIMEOUT) $(PYTEST_ARGS) test/
 
+# DEMO_ARGS: extra arguments for v2x-ahd-demo (e.g. --method late, --bag my_bag).
+DEMO_ARGS ?=
 demo: venv
-	@if [ -f v2x_ahd_ros/tools/demo.py ]; then \
-		$(VENV)/bin/v2x-ahd-demo; \
-	else \
-		echo "make demo: v2x_ahd_ros/tools/demo.py is not written yet (v2x-ahd-demo = v2x_ahd_ros.tools.demo:main)."; \
-		exit 1; \
-	fi
+	$(VENV)/bin/v2x-ahd-demo $(DEMO_ARGS)
 
 lint: venv
 	$(VENV)/bin/ruff check .
