@@ -1,0 +1,212 @@
+"""encoder_node: one per vehicle / roadside unit. Cloud + pose -> what the agent shares.
+
+Subscribes ``points_topic`` (PointCloud2, sensor-data QoS, keep last ``qos_depth``) and the pose
+(``pose_source: pose`` -> PoseStamped on ``pose_topic``; ``tf`` -> TFMessage on ``tf_topic``,
+``world_frame_id`` -> ``frame_id``). Publishes by ``mode``:
+
+* intermediate: ``/<agent>/feature`` (v2x_ahd_msgs/CooperativeFeature);
+* late: ``/<agent>/detections_local`` (vision_msgs/Detection3DArray, sensor frame) +
+  ``/<agent>/shared_pose``;
+* early: ``/<agent>/shared_points`` (PointCloud2, sensor frame) + ``/<agent>/shared_pose``;
+
+plus ``~/processing_time_ms`` (std_msgs/Float64) and ``/diagnostics`` (drop counters).
+All the logic is in :class:`v2x_ahd_ros.runtime.encoder_core.EncoderCore`.
+
+    python -m v2x_ahd_ros.nodes.encoder_node --ros-args --params-file config/nodes.yaml \
+        -p agent_id:=cav_1 -p checkpoint:=checkpoints/compact.pt
+"""
+
+from __future__ import annotations
+
+import array
+import sys
+
+from geometry_msgs.msg import PoseStamped
+from rclpy.node import Node
+from sensor_msgs.msg import PointCloud2, PointField
+from std_msgs.msg import Float64
+
+from v2x_ahd_ros.geometry import pose_to_matrix, set_pose
+from v2x_ahd_ros.nodes import (
+    declare_params,
+    diagnostic_array,
+    guarded,
+    now_ns,
+    reliable_qos,
+    run_node,
+    sensor_qos,
+    stamp_ns,
+)
+from v2x_ahd_ros.pointcloud import PointCloudError, cloud_to_xyzi, xyzi_to_cloud_fields
+from v2x_ahd_ros.runtime.diagnostics import Diagnostics
+from v2x_ahd_ros.runtime.encoder_core import EncoderCore, EncoderOutput, EncoderParams
+
+DEFAULTS = {
+    "agent_id": "", "agent_type": 0, "sensor_height": 1.8, "mode": "intermediate",
+    "checkpoint": "", "device": "auto", "threads": 1,
+    "points_topic": "", "pose_source": "pose", "pose_topic": "", "tf_topic": "/tf",
+    "frame_id": "", "world_frame_id": "map",
+    "feature_topic": "", "detections_topic": "", "shared_points_topic": "",
+    "shared_pose_topic": "",
+    "qos_depth": 1, "pose_qos_depth": 50, "out_qos_depth": 5,
+    "max_points": 200000, "pose_tolerance_s": 0.02, "pose_wait_s": 0.2,
+    "future_tolerance_s": 0.5, "poll_period_s": 0.05, "diagnostics_period_s": 1.0,
+    "warn_period_s": 2.0,
+}
+
+
+class EncoderNode(Node):
+    def __init__(self) -> None:
+        super().__init__("encoder_node")
+        p = declare_params(self, DEFAULTS)
+        agent = p["agent_id"]
+        if not agent:
+            raise ValueError("parameter agent_id is required (e.g. -p agent_id:=cav_1)")
+        params = EncoderParams(
+            agent_id=agent, agent_type=int(p["agent_type"]),
+            sensor_height=float(p["sensor_height"]), mode=p["mode"], frame_id=p["frame_id"],
+            world_frame_id=p["world_frame_id"], max_points=int(p["max_points"]),
+            pose_tolerance_s=float(p["pose_tolerance_s"]), pose_wait_s=float(p["pose_wait_s"]),
+            future_tolerance_s=float(p["future_tolerance_s"]))
+        self.diag = Diagnostics(agent, self.get_logger().warning, float(p["warn_period_s"]))
+        runner = None
+        if params.mode != "early":
+            if not p["checkpoint"]:
+                raise ValueError(f"mode '{params.mode}' needs the checkpoint parameter")
+            from v2x_ahd_ros.runtime.model_runner import ModelRunner
+
+            runner = ModelRunner.from_checkpoint(p["checkpoint"], device=p["device"],
+                                                 threads=int(p["threads"]) or None)
+        self.core = EncoderCore(params, runner, self.diag)
+        if runner is not None:
+            runner.warmup(("encode",) if params.mode == "intermediate" else ("encode", "fuse"))
+        self.p = p
+        self.params = params
+        out_q = reliable_qos(p["out_qos_depth"])
+        if params.mode == "intermediate":
+            from v2x_ahd_msgs.msg import CooperativeFeature
+
+            self._feature_cls = CooperativeFeature
+            self.pub_out = self.create_publisher(
+                CooperativeFeature, p["feature_topic"] or f"/{agent}/feature", out_q)
+        elif params.mode == "late":
+            from vision_msgs.msg import Detection3D, Detection3DArray, ObjectHypothesisWithPose
+
+            self._det_classes = (Detection3DArray, Detection3D, ObjectHypothesisWithPose)
+            self.pub_out = self.create_publisher(
+                Detection3DArray, p["detections_topic"] or f"/{agent}/detections_local", out_q)
+        else:
+            self.pub_out = self.create_publisher(
+                PointCloud2, p["shared_points_topic"] or f"/{agent}/shared_points", out_q)
+        self.pub_pose = None
+        if params.mode != "intermediate":
+            self.pub_pose = self.create_publisher(
+                PoseStamped, p["shared_pose_topic"] or f"/{agent}/shared_pose", out_q)
+        self.pub_time = self.create_publisher(Float64, "~/processing_time_ms", 10)
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(PointCloud2, p["points_topic"] or f"/{agent}/lidar/points",
+                                 self._on_cloud, sensor_qos(p["qos_depth"]))
+        if p["pose_source"] == "pose":
+            self.create_subscription(PoseStamped, p["pose_topic"] or f"/{agent}/pose",
+                                     self._on_pose, reliable_qos(p["pose_qos_depth"]))
+        elif p["pose_source"] == "tf":
+            from tf2_msgs.msg import TFMessage
+
+            self.create_subscription(TFMessage, p["tf_topic"], self._on_tf,
+                                     reliable_qos(p["pose_qos_depth"]))
+        else:
+            raise ValueError(f"pose_source must be 'pose' or 'tf', got '{p['pose_source']}'")
+        self.create_timer(float(p["poll_period_s"]), self._on_poll)
+        self.create_timer(float(p["diagnostics_period_s"]), self._on_diag)
+        dev, mid = (runner.device, runner.model_id) if runner else ("none", "-")
+        self.get_logger().info(f"encoder for '{agent}' ready: mode {params.mode}, device {dev}, "
+                               f"model {mid}")
+
+    # -- callbacks -----------------------------------------------------------------------------
+    @guarded
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        stamp = stamp_ns(msg.header.stamp)
+        try:
+            pts, stats = cloud_to_xyzi(msg)
+        except PointCloudError as exc:
+            self.diag.drop("malformed_cloud", f"{self.params.agent_id}: cloud at stamp {stamp} "
+                                              f"ns on {self.p['points_topic'] or 'points'}: {exc}")
+            return
+        self._publish(self.core.on_cloud(pts, stamp, now_ns(self), msg.header.frame_id,
+                                         stats.nonfinite_dropped))
+
+    @guarded
+    def _on_pose(self, msg: PoseStamped) -> None:
+        self._pose(msg.header.frame_id, stamp_ns(msg.header.stamp), msg.pose)
+
+    @guarded
+    def _on_tf(self, msg) -> None:  # noqa: ANN001 (tf2_msgs is imported lazily)
+        for t in msg.transforms:
+            if t.child_frame_id == self.params.frame_id:
+                self._pose(t.header.frame_id, stamp_ns(t.header.stamp), t.transform)
+
+    def _pose(self, frame_id: str, stamp: int, pose) -> None:  # noqa: ANN001
+        if frame_id and frame_id != self.params.world_frame_id:
+            self.diag.drop("pose_frame", f"{self.params.agent_id}: pose at {stamp} ns is in "
+                                         f"'{frame_id}', expected '{self.params.world_frame_id}'")
+            return
+        try:
+            T = pose_to_matrix(pose)
+        except ValueError as exc:
+            self.diag.drop("bad_pose", f"{self.params.agent_id}: pose at {stamp} ns: {exc}")
+            return
+        self._publish(self.core.on_pose(stamp, T, now_ns(self)))
+
+    @guarded
+    def _on_poll(self) -> None:
+        self._publish(self.core.poll(now_ns(self)))
+
+    def _on_diag(self) -> None:
+        self.pub_diag.publish(diagnostic_array(self, self.diag, self.params.agent_id,
+                                               {"mode": self.params.mode}))
+
+    # -- outputs -------------------------------------------------------------------------------
+    def _publish(self, outputs: list[EncoderOutput]) -> None:
+        from v2x_ahd_ros.features import fill_feature_msg
+
+        for o in outputs:
+            sec, nsec = divmod(o.stamp_ns, 1_000_000_000)
+            if o.feature is not None:
+                self.pub_out.publish(fill_feature_msg(self._feature_cls(), o.feature))
+            elif o.boxes is not None:
+                from v2x_ahd_ros.bag.detections import fill_detection_array
+
+                arr_cls, det_cls, hyp_cls = self._det_classes
+                k = len(o.boxes)
+                self.pub_out.publish(fill_detection_array(
+                    arr_cls(), o.stamp_ns, self.params.frame_id, o.boxes, o.scores,
+                    ["vehicle"] * k, None, det_cls, hyp_cls))
+            else:
+                cf = xyzi_to_cloud_fields(o.points)
+                msg = PointCloud2()
+                msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec
+                msg.header.frame_id = self.params.frame_id
+                msg.height, msg.width = cf.height, cf.width
+                msg.fields = [PointField(name=f.name, offset=f.offset, datatype=f.datatype,
+                                         count=f.count) for f in cf.fields]
+                msg.is_bigendian, msg.point_step, msg.row_step = False, cf.point_step, cf.row_step
+                msg.data = array.array("B", cf.data)     # array: skips rclpy's per-byte check
+                msg.is_dense = cf.is_dense
+                self.pub_out.publish(msg)
+            if self.pub_pose is not None:
+                ps = PoseStamped()
+                ps.header.stamp.sec, ps.header.stamp.nanosec = sec, nsec
+                ps.header.frame_id = self.params.world_frame_id
+                set_pose(ps.pose, o.T_map_sensor)
+                self.pub_pose.publish(ps)
+            self.pub_time.publish(Float64(data=float(o.processing_ms)))
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(EncoderNode, args if args is not None else sys.argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

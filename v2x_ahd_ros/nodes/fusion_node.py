@@ -1,0 +1,237 @@
+"""fusion_node: on each ego. Gathers what the agents shared for each ego sweep, fuses, detects.
+
+Inputs per agent (``agents`` parameter, the ego included or not; empty = accept every agent
+whose topic ``/<agent>/<suffix>`` is discovered, checked every ``discovery_period_s``; with a
+list, discovered agents outside it are counted as ``unknown_agent`` drops), by ``mode``:
+
+* intermediate: ``/<agent>/feature`` (CooperativeFeature);
+* late: ``/<agent>/detections_local`` (Detection3DArray) + ``/<agent>/shared_pose``;
+* early: ``/<agent>/shared_points`` (PointCloud2) + ``/<agent>/shared_pose``.
+
+Subscriptions are raw (serialized bytes), so ``bytes_received`` is what really crossed the wire
+and an undecodable message is a counted drop, not a crash. Outputs: ``/<ego>/detections``
+(Detection3DArray, ego sensor frame, the ego sweep's stamp, class ``vehicle``),
+``/<ego>/markers`` (MarkerArray), ``~/latency_ms`` (sweep stamp -> publish, node clock),
+``~/agents_fused`` (UInt32), ``~/bytes_received`` (UInt64), ``/diagnostics``.
+The logic is in :class:`v2x_ahd_ros.runtime.fusion_core.FusionCore`.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+from typing import Any
+
+from geometry_msgs.msg import Point, PoseStamped
+from rclpy.node import Node
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Float64, UInt32, UInt64
+from visualization_msgs.msg import Marker, MarkerArray
+
+from v2x_ahd_ros.geometry import pose_to_matrix
+from v2x_ahd_ros.nodes import (
+    declare_params,
+    diagnostic_array,
+    guarded,
+    now_ns,
+    reliable_qos,
+    run_node,
+    stamp_ns,
+)
+from v2x_ahd_ros.runtime.diagnostics import Diagnostics
+from v2x_ahd_ros.runtime.fusion_core import FusionCore, FusionOutput, FusionParams
+from v2x_ahd_ros.runtime.markers import build_marker_array, marker_dicts
+
+DEFAULTS = {
+    "ego_id": "", "mode": "intermediate", "checkpoint": "", "device": "auto", "threads": 1,
+    "agents": [], "discovery_period_s": 1.0,
+    "wait_s": 0.05, "max_age_s": 0.15, "comm_range": 70.0, "max_agents": 5,
+    "future_tolerance_s": 0.5, "ego_sensor_height": 1.8,
+    "detections_topic": "", "markers_topic": "", "marker_lifetime_s": 0.3,
+    "qos_depth": 10, "poll_period_s": 0.01, "diagnostics_period_s": 1.0, "warn_period_s": 2.0,
+}
+SUFFIX = {"intermediate": "feature", "late": "detections_local", "early": "shared_points"}
+_NAME = re.compile(r"^/([A-Za-z][A-Za-z0-9_]*)/([a-z_]+)$")
+
+
+class FusionNode(Node):
+    def __init__(self) -> None:
+        super().__init__("fusion_node")
+        p = declare_params(self, DEFAULTS)
+        ego = p["ego_id"]
+        if not ego:
+            raise ValueError("parameter ego_id is required (e.g. -p ego_id:=cav_0)")
+        if not p["checkpoint"]:
+            raise ValueError("parameter checkpoint is required (model, grid and head config)")
+        from v2x_ahd_ros.runtime.model_runner import ModelRunner
+
+        runner = ModelRunner.from_checkpoint(p["checkpoint"], device=p["device"],
+                                             threads=int(p["threads"]) or None)
+        params = FusionParams(
+            ego_id=ego, mode=p["mode"], agents=tuple(a for a in p["agents"] if a),
+            wait_s=float(p["wait_s"]),
+            max_age_s=float(p["max_age_s"]), comm_range=float(p["comm_range"]),
+            max_agents=int(p["max_agents"]), future_tolerance_s=float(p["future_tolerance_s"]),
+            ego_sensor_height=float(p["ego_sensor_height"]))
+        self.diag = Diagnostics(f"fusion {ego}", self.get_logger().warning,
+                                float(p["warn_period_s"]))
+        self.core = FusionCore(params, runner, self.diag)
+        runner.warmup({"intermediate": ("fuse",), "late": (), "early": ("early",)}[params.mode])
+        self.p, self.params = p, params
+        from vision_msgs.msg import Detection3D, Detection3DArray, ObjectHypothesisWithPose
+
+        self._det_classes = (Detection3DArray, Detection3D, ObjectHypothesisWithPose)
+        self.pub_det = self.create_publisher(Detection3DArray,
+                                             p["detections_topic"] or f"/{ego}/detections", 10)
+        self.pub_markers = self.create_publisher(MarkerArray,
+                                                 p["markers_topic"] or f"/{ego}/markers", 10)
+        self.pub_latency = self.create_publisher(Float64, "~/latency_ms", 10)
+        self.pub_agents = self.create_publisher(UInt32, "~/agents_fused", 10)
+        self.pub_bytes = self.create_publisher(UInt64, "~/bytes_received", 10)
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._subscribed: set[str] = set()
+        for agent in dict.fromkeys([ego, *params.agents]):
+            self._subscribe(agent)
+        # Discovery runs always: with an agents list, topics of other agents are subscribed too
+        # so that their messages show up as unknown_agent drops instead of passing unnoticed.
+        self.create_timer(float(p["discovery_period_s"]), self._discover)
+        self.create_timer(float(p["poll_period_s"]), self._on_poll)
+        self.create_timer(float(p["diagnostics_period_s"]), self._on_diag)
+        self.get_logger().info(
+            f"fusion for ego '{ego}' ready: mode {params.mode}, agents "
+            f"{list(params.agents) or 'discovered'}, device {runner.device}, "
+            f"model {runner.model_id}")
+
+    # -- subscriptions -------------------------------------------------------------------------
+    def _subscribe(self, agent: str) -> None:
+        if agent in self._subscribed:
+            return
+        self._subscribed.add(agent)
+        q = reliable_qos(self.p["qos_depth"])
+        mode = self.params.mode
+        if mode == "intermediate":
+            from v2x_ahd_msgs.msg import CooperativeFeature
+
+            self.create_subscription(CooperativeFeature, f"/{agent}/feature",
+                                     lambda b, a=agent: self._on_feature(a, b), q, raw=True)
+            return
+        self.create_subscription(PoseStamped, f"/{agent}/shared_pose",
+                                 lambda b, a=agent: self._on_pose(a, b), q, raw=True)
+        if mode == "late":
+            self.create_subscription(self._det_classes[0], f"/{agent}/detections_local",
+                                     lambda b, a=agent: self._on_dets(a, b), q, raw=True)
+        else:
+            self.create_subscription(PointCloud2, f"/{agent}/shared_points",
+                                     lambda b, a=agent: self._on_points(a, b), q, raw=True)
+
+    def _discover(self) -> None:
+        suffix = SUFFIX[self.params.mode]
+        for name, _types in self.get_topic_names_and_types():
+            m = _NAME.match(name)
+            if m and m.group(2) == suffix and m.group(1) not in self._subscribed:
+                self.get_logger().info(f"discovered agent '{m.group(1)}' ({name})")
+                self._subscribe(m.group(1))
+
+    def _decode(self, raw: bytes, cls: type, agent: str, what: str) -> Any | None:
+        try:
+            return deserialize_message(raw, cls)
+        except Exception as exc:  # noqa: BLE001 - rclpy raises several types for bad CDR
+            self.diag.drop("malformed", f"agent '{agent}': undecodable {what} "
+                                        f"({len(raw)} bytes): {exc}")
+            return None
+
+    # -- callbacks -----------------------------------------------------------------------------
+    @guarded
+    def _on_feature(self, agent: str, raw: bytes) -> None:
+        from v2x_ahd_msgs.msg import CooperativeFeature
+
+        from v2x_ahd_ros.features import FeatureError, fields_from_msg
+
+        msg = self._decode(raw, CooperativeFeature, agent, "feature")
+        if msg is None:
+            return
+        try:
+            fields = fields_from_msg(msg)
+        except FeatureError as exc:
+            self.diag.drop(exc.reason, f"agent '{agent}': {exc}")
+            return
+        self._publish(self.core.on_feature(fields, now_ns(self), topic_agent=agent,
+                                           nbytes=len(raw)))
+
+    @guarded
+    def _on_dets(self, agent: str, raw: bytes) -> None:
+        from v2x_ahd_ros.bag.detections import detections_to_boxes
+
+        msg = self._decode(raw, self._det_classes[0], agent, "detections")
+        if msg is None:
+            return
+        ds = detections_to_boxes(msg)
+        self._publish(self.core.on_detections(agent, stamp_ns(msg.header.stamp), ds.boxes,
+                                              ds.scores, len(raw), now_ns(self),
+                                              msg.header.frame_id))
+
+    @guarded
+    def _on_points(self, agent: str, raw: bytes) -> None:
+        from v2x_ahd_ros.pointcloud import PointCloudError, cloud_to_xyzi
+
+        msg = self._decode(raw, PointCloud2, agent, "shared cloud")
+        if msg is None:
+            return
+        stamp = stamp_ns(msg.header.stamp)
+        try:
+            pts, _ = cloud_to_xyzi(msg)
+        except PointCloudError as exc:
+            self.diag.drop("malformed_cloud", f"agent '{agent}': shared cloud at {stamp} ns: {exc}")
+            return
+        self._publish(self.core.on_points(agent, stamp, pts, len(raw), now_ns(self),
+                                          msg.header.frame_id))
+
+    @guarded
+    def _on_pose(self, agent: str, raw: bytes) -> None:
+        msg = self._decode(raw, PoseStamped, agent, "shared pose")
+        if msg is None:
+            return
+        try:
+            T = pose_to_matrix(msg.pose)
+        except ValueError as exc:
+            self.diag.drop("bad_pose", f"agent '{agent}': shared pose: {exc}")
+            return
+        self._publish(self.core.on_shared_pose(agent, stamp_ns(msg.header.stamp), T,
+                                               now_ns(self)))
+
+    @guarded
+    def _on_poll(self) -> None:
+        self._publish(self.core.poll(now_ns(self)))
+
+    def _on_diag(self) -> None:
+        self.pub_diag.publish(diagnostic_array(self, self.diag, f"{self.params.ego_id}/fusion",
+                                               {"mode": self.params.mode}))
+
+    # -- outputs -------------------------------------------------------------------------------
+    def _publish(self, outputs: list[FusionOutput]) -> None:
+        from v2x_ahd_ros.bag.detections import fill_detection_array
+
+        arr_cls, det_cls, hyp_cls = self._det_classes
+        for o in outputs:
+            k = len(o.boxes)
+            self.pub_det.publish(fill_detection_array(
+                arr_cls(), o.stamp_ns, o.frame_id, o.boxes, o.scores, ["vehicle"] * k, None,
+                det_cls, hyp_cls))
+            self.pub_markers.publish(build_marker_array(
+                marker_dicts(o.boxes, o.scores, frame_id=o.frame_id, stamp_ns=o.stamp_ns,
+                             lifetime_s=float(self.p["marker_lifetime_s"])),
+                MarkerArray, Marker, Point))
+            self.pub_latency.publish(Float64(data=(now_ns(self) - o.stamp_ns) / 1e6))
+            self.pub_agents.publish(UInt32(data=len(o.agents)))
+            self.pub_bytes.publish(UInt64(data=int(o.bytes_received)))
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(FusionNode, args if args is not None else sys.argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

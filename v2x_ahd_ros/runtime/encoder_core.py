@@ -1,0 +1,267 @@
+"""Encoder core: one agent's cloud + pose -> what it shares (plain Python, no rclpy).
+
+Per sweep, in order: stamp checks (future / out of order / repeated), point checks (non-finite
+points removed, empty clouds dropped, clouds beyond ``max_points`` subsampled deterministically
+to ``max_points`` -- every k-th point on an evenly spaced index grid, so the node keeps publishing
+and the result is reproducible), pose matching by stamp (exact or nearest within a tolerance; a
+cloud whose pose has not arrived yet waits up to ``pose_wait_s``), then the mode's work:
+
+* ``intermediate``: pillars + student encoder + compressor -> CooperativeFeature fields;
+* ``late``: the single-agent detector on its own view -> boxes in its sensor frame;
+* ``early``: the (cleaned) cloud itself, shared with the matched pose.
+
+Every refusal is a :class:`~v2x_ahd_ros.runtime.diagnostics.Diagnostics` drop with a reason.
+"""
+
+from __future__ import annotations
+
+import bisect
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from v2x_ahd_ros.features import FeatureError, FeatureSpec, encode_feature
+from v2x_ahd_ros.runtime.diagnostics import Diagnostics
+
+__all__ = ["EncoderCore", "EncoderOutput", "EncoderParams", "PoseBuffer", "MODES", "subsample"]
+
+MODES = ("intermediate", "late", "early")
+NS = 1_000_000_000
+
+
+@dataclass
+class EncoderParams:
+    agent_id: str
+    agent_type: int = 0
+    sensor_height: float = 1.8
+    mode: str = "intermediate"
+    frame_id: str = ""                  # default <agent>/lidar
+    world_frame_id: str = "map"
+    max_points: int = 200_000           # beyond: deterministic subsample to this many
+    min_points: int = 1
+    pose_tolerance_s: float = 0.02      # |cloud stamp - pose stamp| accepted for a match
+    pose_wait_s: float = 0.2            # how long a cloud waits for its pose
+    future_tolerance_s: float = 0.5     # stamps further ahead of the clock are refused (<0: off)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode '{self.mode}' is not one of {', '.join(MODES)}")
+        if not self.frame_id:
+            self.frame_id = f"{self.agent_id}/lidar"
+        if self.max_points < 1:
+            raise ValueError(f"max_points must be >= 1, got {self.max_points}")
+
+
+@dataclass
+class EncoderOutput:
+    stamp_ns: int
+    T_map_sensor: np.ndarray
+    mode: str
+    feature: dict[str, Any] | None = None        # intermediate: CooperativeFeature fields
+    boxes: np.ndarray | None = None              # late: (K, 7) sensor frame
+    scores: np.ndarray | None = None
+    points: np.ndarray | None = None             # early: (N, 4) sensor frame
+    n_points: int = 0
+    processing_ms: float = 0.0
+    stages_ms: dict[str, float] = field(default_factory=dict)
+
+
+def subsample(points: np.ndarray, max_points: int) -> np.ndarray:
+    """Deterministic, order-preserving subsample to ``max_points`` (evenly spaced indices)."""
+    n = points.shape[0]
+    if n <= max_points:
+        return points
+    idx = np.linspace(0, n - 1, max_points).astype(np.int64)
+    return points[idx]
+
+
+class PoseBuffer:
+    """The last ``size`` poses of one agent, sorted by stamp; nearest-stamp lookup."""
+
+    def __init__(self, size: int = 64) -> None:
+        self.size = size
+        self._stamps: list[int] = []
+        self._poses: list[np.ndarray] = []
+
+    def add(self, stamp_ns: int, T: np.ndarray) -> None:
+        i = bisect.bisect_left(self._stamps, stamp_ns)
+        if i < len(self._stamps) and self._stamps[i] == stamp_ns:
+            self._poses[i] = T                    # a repeated stamp: the newest pose wins
+        else:
+            self._stamps.insert(i, stamp_ns)
+            self._poses.insert(i, T)
+        if len(self._stamps) > self.size:
+            del self._stamps[0], self._poses[0]
+
+    def match(self, stamp_ns: int, tolerance_ns: int) -> np.ndarray | None:
+        """The pose nearest to ``stamp_ns`` if within ``tolerance_ns``, else None."""
+        if not self._stamps:
+            return None
+        i = bisect.bisect_left(self._stamps, stamp_ns)
+        best = min((j for j in (i - 1, i) if 0 <= j < len(self._stamps)),
+                   key=lambda j: abs(self._stamps[j] - stamp_ns))
+        if abs(self._stamps[best] - stamp_ns) <= tolerance_ns:
+            return self._poses[best]
+        return None
+
+    @property
+    def latest_stamp(self) -> int | None:
+        return self._stamps[-1] if self._stamps else None
+
+    def __len__(self) -> int:
+        return len(self._stamps)
+
+
+def valid_pose(T: np.ndarray) -> bool:
+    """A finite rigid transform (rotation orthonormal to 1e-3)."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        return False
+    R = T[:3, :3]
+    return bool(np.abs(R @ R.T - np.eye(3)).max() < 1e-3)
+
+
+class EncoderCore:
+    """See the module docstring. ``runner`` is a :class:`ModelRunner` (None only in early mode)."""
+
+    def __init__(self, params: EncoderParams, runner: Any | None, diag: Diagnostics,
+                 spec: FeatureSpec | None = None) -> None:
+        self.p = params
+        self.runner = runner
+        self.diag = diag
+        if params.mode != "early" and runner is None:
+            raise ValueError(f"mode '{params.mode}' needs a model (checkpoint)")
+        if params.mode == "intermediate" and spec is None:
+            spec = FeatureSpec.from_grid(runner.feature_shape, runner.cfg.grid,
+                                         runner.feature_stride, runner.model_id,
+                                         runner.wire_dtype)
+        self.spec = spec
+        self.poses = PoseBuffer()
+        self.sequence = 0
+        self._last_stamp: int | None = None
+        self._pending: list[tuple[int, np.ndarray, int]] = []   # (stamp, points, arrival ns)
+
+    # -- inputs --------------------------------------------------------------------------------
+    def on_pose(self, stamp_ns: int, T_map_sensor: np.ndarray, now_ns: int) -> list[EncoderOutput]:
+        """Store a pose; process clouds that were waiting for it."""
+        if not valid_pose(T_map_sensor):
+            self.diag.drop("bad_pose", f"{self.p.agent_id}: pose at stamp {stamp_ns} ns is not a "
+                                       "finite rigid transform")
+            return []
+        if self._future(stamp_ns, now_ns):
+            self.diag.drop("future_stamp", f"{self.p.agent_id}: pose stamp {stamp_ns} ns is "
+                                           f"{(stamp_ns - now_ns) / 1e9:.3f} s in the future")
+            return []
+        self.poses.add(stamp_ns, np.asarray(T_map_sensor, np.float64))
+        return self._drain(now_ns)
+
+    def on_cloud(self, points: np.ndarray, stamp_ns: int, now_ns: int,
+                 frame_id: str | None = None, nonfinite_dropped: int = 0) -> list[EncoderOutput]:
+        """A converted sweep ((N, 4) float32, sensor frame). Returns 0..n outputs."""
+        where = f"{self.p.agent_id}: cloud at stamp {stamp_ns} ns"
+        if frame_id is not None and frame_id != self.p.frame_id:
+            self.diag.note("frame_id_mismatch", f"{where} has frame_id '{frame_id}', expected "
+                                                f"'{self.p.frame_id}' (used anyway)")
+        if self._future(stamp_ns, now_ns):
+            self.diag.drop("future_stamp", f"{where} is {(stamp_ns - now_ns) / 1e9:.3f} s ahead "
+                                           "of the node clock")
+            return []
+        if self._last_stamp is not None and stamp_ns <= self._last_stamp:
+            reason = "repeated_stamp" if stamp_ns == self._last_stamp else "out_of_order"
+            self.diag.drop(reason, f"{where} is not newer than the last sweep "
+                                   f"({self._last_stamp} ns)")
+            return []
+        pts = np.asarray(points, dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] < 4:
+            self.diag.drop("malformed_cloud", f"{where}: points of shape {pts.shape}, need (N, 4)")
+            return []
+        finite = np.isfinite(pts[:, :3]).all(axis=1)
+        n_bad = int((~finite).sum()) + int(nonfinite_dropped)
+        if n_bad:
+            pts = pts[finite]
+            self.diag.note("nonfinite_points", f"{where}: removed {n_bad} non-finite points")
+        bad_i = ~np.isfinite(pts[:, 3])
+        if bad_i.any():
+            pts = pts[:, :4].copy()
+            pts[bad_i, 3] = 0.0
+            self.diag.note("nonfinite_intensity", f"{where}: {int(bad_i.sum())} non-finite "
+                                                  "intensities set to 0")
+        if pts.shape[0] < self.p.min_points:
+            self.diag.drop("empty_cloud", f"{where} has {pts.shape[0]} usable points "
+                                          f"(min {self.p.min_points})")
+            return []
+        if pts.shape[0] > self.p.max_points:
+            self.diag.note("subsampled", f"{where} has {pts.shape[0]} points > max_points "
+                                         f"{self.p.max_points}: subsampled deterministically")
+            pts = subsample(pts, self.p.max_points)
+        self._pending = [c for c in self._pending if c[0] != stamp_ns]
+        self._pending.append((stamp_ns, pts, now_ns))
+        self._pending.sort(key=lambda c: c[0])
+        return self._drain(now_ns)
+
+    def poll(self, now_ns: int) -> list[EncoderOutput]:
+        """Expire clouds that waited longer than ``pose_wait_s`` for their pose."""
+        return self._drain(now_ns)
+
+    # -- internals -----------------------------------------------------------------------------
+    def _future(self, stamp_ns: int, now_ns: int) -> bool:
+        tol = self.p.future_tolerance_s
+        return tol >= 0 and stamp_ns - now_ns > tol * NS
+
+    def _drain(self, now_ns: int) -> list[EncoderOutput]:
+        out: list[EncoderOutput] = []
+        keep: list[tuple[int, np.ndarray, int]] = []
+        tol = int(self.p.pose_tolerance_s * NS)
+        for stamp, pts, arrived in self._pending:
+            if self._last_stamp is not None and stamp <= self._last_stamp:
+                self.diag.drop("out_of_order", f"{self.p.agent_id}: cloud at stamp {stamp} ns "
+                                               "was overtaken by a newer sweep")
+                continue
+            T = self.poses.match(stamp, tol)
+            if T is None:
+                if now_ns - arrived > self.p.pose_wait_s * NS:
+                    latest = self.poses.latest_stamp
+                    self.diag.drop("missing_pose", f"{self.p.agent_id}: no pose within "
+                                   f"{self.p.pose_tolerance_s * 1e3:.0f} ms of cloud stamp "
+                                   f"{stamp} ns after {self.p.pose_wait_s:.2f} s (latest pose "
+                                   f"stamp: {latest})")
+                else:
+                    keep.append((stamp, pts, arrived))
+                continue
+            res = self._process(stamp, pts, T)
+            if res is not None:
+                self._last_stamp = stamp
+                out.append(res)
+        self._pending = keep
+        return out
+
+    def _process(self, stamp_ns: int, pts: np.ndarray, T: np.ndarray) -> EncoderOutput | None:
+        from v2x_ahd_ros.runtime.model_runner import Timings
+
+        t0 = time.perf_counter()
+        timings = Timings()
+        res = EncoderOutput(stamp_ns=stamp_ns, T_map_sensor=T, mode=self.p.mode,
+                            n_points=int(pts.shape[0]))
+        if self.p.mode == "intermediate":
+            fmap = self.runner.encode(pts, self.p.sensor_height, timings)
+            try:
+                res.feature = encode_feature(
+                    fmap, self.spec, agent_id=self.p.agent_id, agent_type=self.p.agent_type,
+                    stamp_ns=stamp_ns, frame_id=self.p.frame_id, T_map_sensor=T,
+                    sensor_height=self.p.sensor_height, sequence=self.sequence,
+                    world_frame_id=self.p.world_frame_id)
+            except FeatureError as exc:
+                self.diag.drop(exc.reason, str(exc))
+                return None
+            self.sequence += 1
+        elif self.p.mode == "late":
+            res.boxes, res.scores = self.runner.detect_local(pts, self.p.sensor_height, timings)
+        else:
+            res.points = pts
+        res.processing_ms = (time.perf_counter() - t0) * 1e3
+        res.stages_ms = dict(timings.ms)
+        self.diag.time("processing_ms", res.processing_ms)
+        self.diag.count("published")
+        return res

@@ -1,0 +1,385 @@
+"""Ego fusion core: gather what the agents shared for each ego sweep, then fuse and detect.
+
+Plain Python (no rclpy). One ``Contribution`` per (agent, sweep): a decoded feature
+(intermediate), boxes in the agent's sensor frame (late) or its cloud (early), always with the
+agent's pose ``T_map_sensor``. Gathering rules (every refusal is a counted, throttled drop):
+
+* the ego's own contribution opens a frame; the frame fires ``wait_s`` after it arrived (from
+  :meth:`FusionCore.poll`, driven by a timer) or as soon as every expected agent has delivered;
+* an agent's contribution is used for the frame when ``|stamp - ego stamp| <= max_age_s``
+  (nearest stamp wins); older ones are dropped as ``stale``;
+* agents farther than ``comm_range`` (planar distance of the sensor poses) are ``out_of_range``;
+  beyond ``max_agents`` the farthest are dropped (``over_max_agents``);
+* a second contribution of the same agent for the same stamp is a ``duplicate_agent`` (the first
+  is kept); an agent not in the configured list is ``unknown_agent``; a contribution whose
+  ``agent_id`` disagrees with the topic it came on is ``agent_mismatch``;
+* ego stamps that do not advance are ``out_of_order``; stamps ahead of the clock ``future_stamp``.
+
+Order of the fused agents: ego first, then the others by planar distance (ties by name), the
+order of ``data/view.py``'s samples, so live and offline results agree (early fusion's pillars
+keep the first points of a cell, so order matters there).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from v2x_ahd_ros.features import FeatureError, FeatureSpec, decode_feature
+from v2x_ahd_ros.geometry import inv_se3, transform_boxes, transform_points
+from v2x_ahd_ros.runtime.diagnostics import Diagnostics
+from v2x_ahd_ros.runtime.encoder_core import MODES, valid_pose
+
+__all__ = ["Contribution", "FusionCore", "FusionOutput", "FusionParams", "PosePairer"]
+
+NS = 1_000_000_000
+
+
+@dataclass
+class FusionParams:
+    ego_id: str
+    mode: str = "intermediate"
+    agents: tuple[str, ...] = ()        # expected agents (incl. or excl. the ego); () = accept any
+    wait_s: float = 0.05
+    max_age_s: float = 0.15
+    comm_range: float = 70.0
+    max_agents: int = 5
+    future_tolerance_s: float = 0.5     # < 0: no check
+    ego_sensor_height: float = 1.8      # early mode (the ego's cloud carries no height)
+    frame_id: str = ""                  # default <ego>/lidar
+    buffer_per_agent: int = 8
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode '{self.mode}' is not one of {', '.join(MODES)}")
+        if not self.frame_id:
+            self.frame_id = f"{self.ego_id}/lidar"
+        self.agents = tuple(self.agents)
+
+
+@dataclass
+class Contribution:
+    agent_id: str
+    stamp_ns: int
+    T_map_sensor: np.ndarray
+    payload: Any                        # np (C,H,W) | (boxes, scores) | (N,4) points
+    nbytes: int = 0
+    sensor_height: float = 1.8
+    arrived_ns: int = 0
+
+
+@dataclass
+class FusionOutput:
+    stamp_ns: int
+    frame_id: str
+    boxes: np.ndarray
+    scores: np.ndarray
+    agents: list[str]
+    bytes_received: int
+    compute_ms: float
+    stages_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class _Frame:
+    ego: Contribution
+    deadline_ns: int
+
+
+class PosePairer:
+    """Pairs payloads with poses published separately (late/early modes) by exact stamp."""
+
+    def __init__(self, diag: Diagnostics, wait_s: float = 0.5, size: int = 16) -> None:
+        self.diag, self.wait_ns, self.size = diag, int(wait_s * NS), size
+        self._poses: dict[str, dict[int, np.ndarray]] = {}
+        self._items: dict[str, dict[int, tuple[Any, int, int]]] = {}
+
+    def add_pose(self, agent: str, stamp_ns: int, T: np.ndarray, now_ns: int
+                 ) -> list[tuple[str, int, Any, int, np.ndarray]]:
+        if not valid_pose(T):
+            self.diag.drop("bad_pose", f"{agent}: shared pose at {stamp_ns} ns is not a finite "
+                                       "rigid transform")
+            return []
+        poses = self._poses.setdefault(agent, {})
+        poses[stamp_ns] = np.asarray(T, np.float64)
+        while len(poses) > self.size:
+            del poses[min(poses)]
+        return self._match(agent, now_ns)
+
+    def add_item(self, agent: str, stamp_ns: int, payload: Any, nbytes: int, now_ns: int
+                 ) -> list[tuple[str, int, Any, int, np.ndarray]]:
+        items = self._items.setdefault(agent, {})
+        if stamp_ns in items:
+            self.diag.drop("duplicate_agent", f"agent '{agent}' sent two payloads for stamp "
+                                              f"{stamp_ns} ns (kept the first)")
+            return []
+        items[stamp_ns] = (payload, nbytes, now_ns)
+        return self._match(agent, now_ns)
+
+    def _match(self, agent: str, now_ns: int) -> list[tuple[str, int, Any, int, np.ndarray]]:
+        poses, items = self._poses.get(agent, {}), self._items.get(agent, {})
+        out = []
+        for stamp in sorted(items):
+            payload, nbytes, arrived = items[stamp]
+            if stamp in poses:
+                out.append((agent, stamp, payload, nbytes, poses.pop(stamp)))
+                del items[stamp]
+            elif now_ns - arrived > self.wait_ns:
+                self.diag.drop("missing_pose", f"agent '{agent}': no shared pose for stamp "
+                                               f"{stamp} ns within {self.wait_ns / 1e9:.2f} s")
+                del items[stamp]
+        return out
+
+    def poll(self, now_ns: int) -> list[tuple[str, int, Any, int, np.ndarray]]:
+        out = []
+        for agent in list(self._items):
+            out += self._match(agent, now_ns)
+        return out
+
+
+class FusionCore:
+    """See the module docstring. ``runner``: ModelRunner (None allowed in late mode only)."""
+
+    def __init__(self, params: FusionParams, runner: Any | None, diag: Diagnostics,
+                 spec: FeatureSpec | None = None, cfg: Any | None = None) -> None:
+        self.p, self.runner, self.diag = params, runner, diag
+        if params.mode != "late" and runner is None:
+            raise ValueError(f"mode '{params.mode}' needs a model (checkpoint)")
+        if params.mode == "intermediate" and spec is None:
+            spec = FeatureSpec.from_grid(runner.feature_shape, runner.cfg.grid,
+                                         runner.feature_stride, runner.model_id,
+                                         runner.wire_dtype)
+        self.spec = spec
+        self.cfg = cfg if cfg is not None else (runner.cfg if runner is not None else None)
+        if params.mode == "late" and self.cfg is None:
+            raise ValueError("late mode needs the model config (head thresholds, grid)")
+        self._buf: dict[str, dict[int, Contribution]] = {}
+        self._frames: list[_Frame] = []
+        self._last_ego_stamp: int | None = None
+        self._used: dict[str, deque[int]] = {}      # stamps already fused, per agent
+        self.pairer = PosePairer(diag)
+
+    # -- inputs --------------------------------------------------------------------------------
+    def on_feature(self, fields: dict[str, Any], now_ns: int, topic_agent: str | None = None,
+                   nbytes: int | None = None) -> list[FusionOutput]:
+        """A CooperativeFeature's fields (intermediate mode); ``nbytes``: serialized size."""
+        try:
+            f = decode_feature(fields, self.spec)
+        except FeatureError as exc:
+            self.diag.drop(exc.reason, f"{exc} (topic agent: {topic_agent})")
+            return []
+        if not self._check_agent(f.agent_id, topic_agent, f.stamp_ns):
+            return []
+        c = Contribution(f.agent_id, f.stamp_ns, f.T_map_sensor, f.tensor,
+                         f.nbytes if nbytes is None else int(nbytes), f.sensor_height, now_ns)
+        return self.add(c, now_ns)
+
+    def on_detections(self, agent: str, stamp_ns: int, boxes: np.ndarray, scores: np.ndarray,
+                      nbytes: int, now_ns: int, frame_id: str = "") -> list[FusionOutput]:
+        """An agent's detections_local (late mode); paired with its shared pose by stamp."""
+        b = np.asarray(boxes, np.float64).reshape(-1, 7)
+        s = np.asarray(scores, np.float64).reshape(-1)
+        if not (np.isfinite(b).all() and np.isfinite(s).all()) or len(s) != len(b):
+            self.diag.drop("malformed_detections", f"agent '{agent}' detections at {stamp_ns} ns "
+                                                   "are non-finite or inconsistent")
+            return []
+        if not self._check_agent(agent, agent, stamp_ns, frame_id):
+            return []
+        return self._paired(self.pairer.add_item(agent, stamp_ns, (b, s), nbytes, now_ns), now_ns)
+
+    def on_points(self, agent: str, stamp_ns: int, points: np.ndarray, nbytes: int,
+                  now_ns: int, frame_id: str = "") -> list[FusionOutput]:
+        """An agent's shared cloud (early mode, sensor frame); paired with its shared pose."""
+        if not self._check_agent(agent, agent, stamp_ns, frame_id):
+            return []
+        pts = np.asarray(points, np.float32)
+        pts = pts[np.isfinite(pts[:, :3]).all(axis=1)]
+        if len(pts) == 0:
+            self.diag.drop("empty_cloud", f"agent '{agent}' shared an empty cloud at {stamp_ns} ns")
+            return []
+        return self._paired(self.pairer.add_item(agent, stamp_ns, pts, nbytes, now_ns), now_ns)
+
+    def on_shared_pose(self, agent: str, stamp_ns: int, T: np.ndarray, now_ns: int
+                       ) -> list[FusionOutput]:
+        if not self._check_agent(agent, agent, stamp_ns):
+            return []
+        return self._paired(self.pairer.add_pose(agent, stamp_ns, T, now_ns), now_ns)
+
+    def add(self, c: Contribution, now_ns: int) -> list[FusionOutput]:
+        """A validated contribution of any mode; may fire frames."""
+        tol = self.p.future_tolerance_s
+        if tol >= 0 and c.stamp_ns - now_ns > tol * NS:
+            ahead = (c.stamp_ns - now_ns) / 1e9
+            self.diag.drop("future_stamp", f"agent '{c.agent_id}' stamp {c.stamp_ns} ns is "
+                                           f"{ahead:.3f} s ahead of the clock")
+            return []
+        if c.agent_id == self.p.ego_id:
+            return self._add_ego(c, now_ns)
+        buf = self._buf.setdefault(c.agent_id, {})
+        if c.stamp_ns in buf or c.stamp_ns in self._used.get(c.agent_id, ()):
+            self.diag.drop("duplicate_agent", f"agent '{c.agent_id}' sent twice for stamp "
+                                              f"{c.stamp_ns} ns (kept the first)")
+            return []
+        if (self._last_ego_stamp is not None
+                and c.stamp_ns < self._last_ego_stamp - self.p.max_age_s * NS):
+            self.diag.drop("stale", f"agent '{c.agent_id}' stamp {c.stamp_ns} ns is older than "
+                                    f"the last ego sweep ({self._last_ego_stamp} ns) by more than "
+                                    f"max_age {self.p.max_age_s:.3f} s")
+            return []
+        buf[c.stamp_ns] = c
+        while len(buf) > self.p.buffer_per_agent:
+            del buf[min(buf)]
+        return self._fire_complete(now_ns)
+
+    def poll(self, now_ns: int) -> list[FusionOutput]:
+        """Fire frames whose wait window has passed (call from a timer)."""
+        out = self._paired(self.pairer.poll(now_ns), now_ns)
+        while self._frames and self._frames[0].deadline_ns <= now_ns:
+            out.append(self._fire(self._frames.pop(0)))
+        return out
+
+    # -- internals -----------------------------------------------------------------------------
+    def _check_agent(self, agent: str, topic_agent: str | None, stamp_ns: int,
+                     frame_id: str = "") -> bool:
+        if topic_agent is not None and agent != topic_agent:
+            self.diag.drop("agent_mismatch", f"agent_id '{agent}' arrived on the topic of agent "
+                                             f"'{topic_agent}' (stamp {stamp_ns} ns)")
+            return False
+        known = self.p.agents
+        if known and agent not in known and agent != self.p.ego_id:
+            self.diag.drop("unknown_agent", f"agent '{agent}' is not in the agents list "
+                                            f"{list(known)} (stamp {stamp_ns} ns)")
+            return False
+        if frame_id and frame_id != f"{agent}/lidar":
+            self.diag.note("frame_id_mismatch", f"agent '{agent}': frame_id '{frame_id}', "
+                                                f"expected '{agent}/lidar' (used anyway)")
+        return True
+
+    def _paired(self, items: list[tuple[str, int, Any, int, np.ndarray]], now_ns: int
+                ) -> list[FusionOutput]:
+        out: list[FusionOutput] = []
+        for agent, stamp, payload, nbytes, T in items:
+            h = self.p.ego_sensor_height
+            out += self.add(Contribution(agent, stamp, T, payload, nbytes, h, now_ns), now_ns)
+        return out
+
+    def _add_ego(self, c: Contribution, now_ns: int) -> list[FusionOutput]:
+        last = self._frames[-1].ego.stamp_ns if self._frames else self._last_ego_stamp
+        if last is not None and c.stamp_ns <= last:
+            reason = "duplicate_agent" if c.stamp_ns == last else "out_of_order"
+            self.diag.drop(reason, f"ego '{c.agent_id}' stamp {c.stamp_ns} ns does not advance "
+                                   f"past {last} ns")
+            return []
+        out = []
+        # A newer ego sweep closes the frames still waiting: their window cannot be useful now.
+        while self._frames:
+            out.append(self._fire(self._frames.pop(0)))
+        self._frames.append(_Frame(c, now_ns + int(self.p.wait_s * NS)))
+        return out + self._fire_complete(now_ns)
+
+    def _expected_others(self) -> set[str]:
+        return {a for a in self.p.agents if a != self.p.ego_id}
+
+    def _fire_complete(self, now_ns: int) -> list[FusionOutput]:
+        """Fire the oldest frame early when every expected agent has delivered for it."""
+        expected = self._expected_others()
+        if not self._frames or not self.p.agents:     # discovery: only the window fires
+            return []
+        fr = self._frames[0]
+        tol = self.p.max_age_s * NS
+        have = {a for a in expected
+                if any(abs(s - fr.ego.stamp_ns) <= tol for s in self._buf.get(a, {}))}
+        if have == expected:
+            self._frames.pop(0)
+            return [self._fire(fr)]
+        return []
+
+    def _select(self, ego: Contribution) -> list[Contribution]:
+        chosen: list[tuple[float, Contribution]] = []
+        tol = self.p.max_age_s * NS
+        p_ego = ego.T_map_sensor[:2, 3]
+        for agent in sorted(self._buf):
+            buf = self._buf[agent]
+            if not buf:
+                continue
+            for s in [s for s in buf if s < ego.stamp_ns - tol]:     # never usable again
+                del buf[s]
+                self.diag.drop("stale", f"agent '{agent}': stamp {s} ns is "
+                                        f"{(ego.stamp_ns - s) / 1e9:.3f} s older than the ego "
+                                        f"sweep {ego.stamp_ns} ns (max_age "
+                                        f"{self.p.max_age_s:.3f} s)")
+            if not buf:
+                continue
+            best = min(buf, key=lambda s: abs(s - ego.stamp_ns))
+            if abs(best - ego.stamp_ns) > tol:      # only newer ones left: keep for later frames
+                continue
+            c = buf.pop(best)
+            self._used.setdefault(agent, deque(maxlen=32)).append(best)
+            d = float(np.linalg.norm(c.T_map_sensor[:2, 3] - p_ego))
+            if d > self.p.comm_range:
+                self.diag.drop("out_of_range", f"agent '{agent}' is {d:.1f} m from the ego "
+                                               f"(comm_range {self.p.comm_range:.0f} m)")
+                continue
+            chosen.append((d, c))
+        if len(chosen) > self.p.max_agents - 1:
+            chosen.sort(key=lambda dc: dc[0])
+            for _, c in chosen[self.p.max_agents - 1:]:
+                self.diag.drop("over_max_agents", f"agent '{c.agent_id}' is beyond the "
+                                                  f"{self.p.max_agents} nearest agents")
+            chosen = chosen[: self.p.max_agents - 1]
+        # Ego first, then by distance (ties by name), as data/view.py orders a CoopSample.
+        return [ego] + [c for _, c in sorted(chosen, key=lambda dc: (dc[0], dc[1].agent_id))]
+
+    def _fire(self, fr: _Frame) -> FusionOutput:
+        ego = fr.ego
+        self._last_ego_stamp = ego.stamp_ns
+        group = self._select(ego)
+        t0 = time.perf_counter()
+        T_map_ego = ego.T_map_sensor
+        T_ego = np.stack([inv_se3(T_map_ego) @ c.T_map_sensor for c in group])
+        T_ego[0] = np.eye(4)            # exact identity for the ego, as the offline samples
+        stages: dict[str, float] = {}
+        if self.p.mode == "intermediate":
+            from v2x_ahd_ros.runtime.model_runner import Timings
+            tm = Timings()
+            boxes, scores = self.runner.fuse_detect([c.payload for c in group], T_ego,
+                                                    ego.sensor_height, tm)
+            stages = tm.ms
+        elif self.p.mode == "late":
+            boxes, scores = self._late(group, T_ego)
+        else:
+            from v2x_ahd_ros.runtime.model_runner import Timings
+            tm = Timings()
+            pairs = zip(T_ego, group, strict=True)
+            pts = np.concatenate([transform_points(T, c.payload) for T, c in pairs])
+            boxes, scores = self.runner.detect_early(pts, self.p.ego_sensor_height, tm)
+            stages = tm.ms
+        ms = (time.perf_counter() - t0) * 1e3
+        self.diag.time("compute_ms", ms)
+        self.diag.count("frames")
+        return FusionOutput(ego.stamp_ns, self.p.frame_id, boxes, scores,
+                            [c.agent_id for c in group], int(sum(c.nbytes for c in group)), ms,
+                            stages)
+
+    def _late(self, group: list[Contribution], T_ego: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes of every agent -> ego frame, then the model's own post-processing (score and
+        extent filters, rotated NMS, range) on the union, as the offline late mode does."""
+        from v2x_ahd_ros.eval.postprocess import postprocess
+
+        pairs = zip(T_ego, group, strict=True)
+        boxes = np.concatenate([transform_boxes(T, c.payload[0]) for T, c in pairs])
+        scores = np.concatenate([c.payload[1] for c in group])
+        if len(boxes) == 0:
+            return boxes.reshape(0, 7), scores
+        # postprocess works in the height-normalized ego frame (its z-range test)
+        shift = self.p.ego_sensor_height - self.cfg.grid.ref_sensor_height
+        boxes[:, 2] += shift
+        boxes, scores = postprocess(boxes, scores, self.cfg.head, self.cfg.grid)
+        boxes = np.array(boxes, dtype=np.float64).reshape(-1, 7)
+        boxes[:, 2] -= shift
+        return boxes, np.asarray(scores, dtype=np.float64).reshape(-1)

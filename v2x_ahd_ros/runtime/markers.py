@@ -1,0 +1,74 @@
+"""Detections -> rviz markers (plain Python; message classes are handed in by the node).
+
+One ``MarkerArray`` per frame: a DELETEALL first (so a frame with fewer boxes leaves no stale ones
+behind), one LINE_LIST with the edges of every box (plus a cross on the front face to show the
+heading) and one TEXT_VIEW_FACING score label per box above it. Every marker carries a lifetime so
+rviz clears them when the detector stops publishing.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from v2x_ahd_ros.geometry import boxes_to_corners
+
+__all__ = ["BOX_EDGES", "build_marker_array", "marker_dicts"]
+
+LINE_LIST, TEXT_VIEW_FACING = 5, 9          # visualization_msgs/Marker types
+ADD, DELETEALL = 0, 3                       # visualization_msgs/Marker actions
+
+#: Corner index pairs (geometry.BOX_CORNER_ORDER): bottom, top, verticals, front-face cross.
+BOX_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4],
+                      [0, 4], [1, 5], [2, 6], [3, 7], [0, 5], [1, 4]], dtype=np.int64)
+
+
+def marker_dicts(boxes: np.ndarray, scores: np.ndarray, *, frame_id: str, stamp_ns: int,
+                 ns: str = "detections", lifetime_s: float = 0.3, line_width: float = 0.1,
+                 color: tuple[float, float, float, float] = (1.0, 0.2, 0.2, 1.0),
+                 text_height: float = 0.8) -> list[dict[str, Any]]:
+    """(K, 7) boxes + (K,) scores -> marker descriptions: DELETEALL, LINE_LIST, K texts."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if scores.shape[0] != boxes.shape[0]:
+        raise ValueError(f"{boxes.shape[0]} boxes but {scores.shape[0]} scores")
+    base = {"frame_id": frame_id, "stamp_ns": int(stamp_ns), "ns": ns,
+            "lifetime_s": float(lifetime_s)}
+    out: list[dict[str, Any]] = [{**base, "id": 0, "type": LINE_LIST, "action": DELETEALL,
+                                  "points": np.zeros((0, 3)), "text": "", "position": (0, 0, 0),
+                                  "scale": (0, 0, 0), "color": color}]
+    if boxes.shape[0] == 0:
+        return out
+    corners = boxes_to_corners(boxes)                                 # (K, 8, 3)
+    segs = corners[:, BOX_EDGES.reshape(-1)].reshape(-1, 3)          # (K * 28, 3)
+    out.append({**base, "id": 0, "type": LINE_LIST, "action": ADD, "points": segs, "text": "",
+                "position": (0.0, 0.0, 0.0), "scale": (line_width, 0.0, 0.0), "color": color})
+    tops = boxes[:, 2] + boxes[:, 5] / 2 + text_height
+    for k in range(boxes.shape[0]):          # one label per box (<= max_detections)
+        out.append({**base, "id": k + 1, "type": TEXT_VIEW_FACING, "action": ADD,
+                    "points": np.zeros((0, 3)), "text": f"{scores[k]:.2f}",
+                    "position": (float(boxes[k, 0]), float(boxes[k, 1]), float(tops[k])),
+                    "scale": (0.0, 0.0, text_height), "color": (1.0, 1.0, 1.0, 1.0)})
+    return out
+
+
+def build_marker_array(dicts: list[dict[str, Any]], marker_array_cls: Any, marker_cls: Any,
+                       point_cls: Any) -> Any:
+    """Marker descriptions -> ``visualization_msgs/MarkerArray`` (classes passed by the node)."""
+    arr = marker_array_cls()
+    for d in dicts:
+        m = marker_cls()
+        m.header.frame_id = d["frame_id"]
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(d["stamp_ns"], 1_000_000_000)
+        m.ns, m.id, m.type, m.action = d["ns"], int(d["id"]), int(d["type"]), int(d["action"])
+        m.pose.position.x, m.pose.position.y, m.pose.position.z = map(float, d["position"])
+        m.pose.orientation.w = 1.0
+        m.scale.x, m.scale.y, m.scale.z = map(float, d["scale"])
+        m.color.r, m.color.g, m.color.b, m.color.a = map(float, d["color"])
+        sec, frac = divmod(d["lifetime_s"], 1.0)
+        m.lifetime.sec, m.lifetime.nanosec = int(sec), int(frac * 1e9)
+        m.text = d["text"]
+        m.points = [point_cls(x=float(x), y=float(y), z=float(z)) for x, y, z in d["points"]]
+        arr.markers.append(m)
+    return arr
