@@ -80,6 +80,9 @@ class PillarConfig:
     max_pillars: int = 40000
     pfn_channels: int = 64
 
+    def __post_init__(self) -> None:
+        _positive(self, ("max_points_per_pillar", "max_pillars", "pfn_channels"))
+
 
 @dataclass(frozen=True)
 class EncoderConfig:
@@ -87,28 +90,69 @@ class EncoderConfig:
 
     backbone: str = "spare_pillar"            # "spare_pillar" | "point_pillar"
     stage_channels: tuple[int, ...] = (32, 64, 128, 256)   # sparse stages, strides 1/2/4/8
-    # SubM layers per stage (after the strided one)
-    stage_layers: tuple[int, ...] = (1, 2, 2, 2)
+    # SubM layers per stage (after the strided one); Table 1 student: 2/1/1/1
+    stage_layers: tuple[int, ...] = (2, 1, 1, 1)
     dense_channels: int = 256                              # dense stage at stride 16
     dense_layers: int = 2
     neck_channels: int = 384                               # output of the neck, at neck_stride
     neck_stride: int = 4
     sparse_backend: str = "auto"                           # "auto" | "torch" | "spconv"
 
+    def __post_init__(self) -> None:
+        _choice(self, "backbone", ("spare_pillar", "point_pillar"))
+        _choice(self, "sparse_backend", ("auto", "torch", "spconv"))
+        _positive(self, ("dense_channels", "neck_channels", "neck_stride"))
+        if not self.stage_channels or min(self.stage_channels) <= 0:
+            raise ConfigError(
+                f"stage_channels: need positive channel counts, got {self.stage_channels}")
+        if len(self.stage_layers) != len(self.stage_channels) or min(self.stage_layers) < 0:
+            raise ConfigError(
+                f"stage_layers: need one non-negative count per stage "
+                f"({len(self.stage_channels)}), got {self.stage_layers}"
+            )
+        if self.dense_layers < 0:
+            raise ConfigError(f"dense_layers: must be >= 0, got {self.dense_layers}")
+
 
 @dataclass(frozen=True)
 class CompressionConfig:
+    """1x1 conv C -> C/ratio before the wire and 1x1 conv back after it (paper eq. 2-4)."""
+
     ratio: int = 32
-    wire_dtype: str = "float16"
+    wire_dtype: str = "float16"     # what the feature message carries; the model itself is fp32
+
+    def __post_init__(self) -> None:
+        _positive(self, ("ratio",))
+        _choice(self, "wire_dtype", ("float16", "float32"))
 
 
 @dataclass(frozen=True)
 class FusionConfig:
+    """Fusion module (a registry name, see model/fusion). MSA: Linear C->dim, ``heads``-head
+    attention over the agents of each BEV cell, Linear dim->dim (paper Table 1: 384->256, 3 heads).
+
+    256 is not divisible by 3 heads: each head gets ``head_dim`` channels (0 = round(dim/heads),
+    i.e. 85 for the paper), the concatenated heads (3 x 85 = 255) are projected back to ``dim``
+    by the output projection W_o, so the module's input and output widths stay as in the paper.
+    """
+
     method: str = "msa"
     dim: int = 256
     heads: int = 3
+    head_dim: int = 0
     comm_range: float = 70.0
     max_agents: int = 5
+
+    def __post_init__(self) -> None:
+        _positive(self, ("dim", "heads", "comm_range", "max_agents"))
+        if self.head_dim < 0:
+            raise ConfigError(f"head_dim: must be >= 0 (0 = round(dim/heads)), got {self.head_dim}")
+        if not self.method:
+            raise ConfigError("method: must name a registered fusion method")
+
+    @property
+    def resolved_head_dim(self) -> int:
+        return self.head_dim or max(1, round(self.dim / self.heads))
 
 
 @dataclass(frozen=True)
@@ -119,6 +163,16 @@ class AnchorConfig:
     pos_iou: float = 0.6
     neg_iou: float = 0.45
 
+    def __post_init__(self) -> None:
+        if len(self.size_lwh) != 3 or min(self.size_lwh) <= 0:
+            raise ConfigError(f"size_lwh: need three positive sizes, got {self.size_lwh}")
+        if not self.rotations:
+            raise ConfigError("rotations: need at least one anchor rotation")
+        if not 0.0 <= self.neg_iou <= self.pos_iou <= 1.0:
+            raise ConfigError(
+                f"pos_iou: need 0 <= neg_iou ({self.neg_iou}) <= pos_iou ({self.pos_iou}) <= 1"
+            )
+
 
 @dataclass(frozen=True)
 class HeadConfig:
@@ -128,6 +182,14 @@ class HeadConfig:
     pre_nms_top_k: int = 1000
     max_detections: int = 100
     max_box_extent: float = 6.0
+    dir_offset: float = math.pi / 4   # direction bins are [off, off+pi) and [off+pi, off+2pi)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.score_threshold < 1.0:
+            raise ConfigError(f"score_threshold: must lie in [0, 1), got {self.score_threshold}")
+        if not 0.0 < self.nms_iou <= 1.0:
+            raise ConfigError(f"nms_iou: must lie in (0, 1], got {self.nms_iou}")
+        _positive(self, ("pre_nms_top_k", "max_detections", "max_box_extent"))
 
 
 @dataclass(frozen=True)
@@ -135,13 +197,22 @@ class LossConfig:
     lambda_det: float = 1.0
     lambda_kd: float = 1.0
     kd_temperature: float = 10.0
-    kd_region: str = "all"          # "all" | "occupied" | "foreground"
+    kd_region: str = "all"          # "all" | "occupied" (teacher input has points) | "foreground"
+    kd_detach_teacher: bool = True  # KD moves the student towards the teacher, not the reverse
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     smooth_l1_beta: float = 1.0 / 9.0
     cls_weight: float = 1.0
     reg_weight: float = 2.0
     dir_weight: float = 0.2
+
+    def __post_init__(self) -> None:
+        _choice(self, "kd_region", ("all", "occupied", "foreground"))
+        _positive(self, ("kd_temperature", "smooth_l1_beta"))
+        for name in ("lambda_det", "lambda_kd", "focal_alpha", "focal_gamma",
+                     "cls_weight", "reg_weight", "dir_weight"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -159,7 +230,26 @@ class TrainConfig:
     augment_rotation_deg: float = 45.0
     augment_scale: tuple[float, float] = (0.95, 1.05)
     amp: bool = True                # only takes effect on CUDA
-    grad_clip: float = 10.0
+    grad_clip: float = 10.0         # 0 = off
+    teacher_checkpoint: str = ""    # teacher_mode "frozen": checkpoint whose teacher weights load
+    val_every: int = 1              # epochs between validations (the last epoch always validates)
+    val_max_samples: int = 0        # 0 = the whole validation split
+    log_every: int = 10             # iterations between TensorBoard scalars
+
+    def __post_init__(self) -> None:
+        _positive(self, ("epochs", "batch_size", "lr", "lr_step_epochs", "val_every", "log_every"))
+        _choice(self, "teacher_mode", ("joint", "frozen"))
+        if not 0.0 < self.lr_gamma <= 1.0:
+            raise ConfigError(f"lr_gamma: must lie in (0, 1], got {self.lr_gamma}")
+        if self.augment_rotation_deg < 0 or self.augment_rotation_deg > 180:
+            raise ConfigError(
+                f"augment_rotation_deg: must lie in [0, 180], got {self.augment_rotation_deg}")
+        lo, hi = self.augment_scale
+        if not 0 < lo <= hi:
+            raise ConfigError(f"augment_scale: need 0 < low <= high, got {self.augment_scale}")
+        for name in ("weight_decay", "grad_clip", "num_workers", "val_max_samples"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -168,6 +258,10 @@ class DataConfig:
     ego_agents: str = "vehicles"    # "vehicles" (every connected vehicle takes a turn) | "first"
     max_agents: int = 5
 
+    def __post_init__(self) -> None:
+        _positive(self, ("comm_range", "max_agents"))
+        _choice(self, "ego_agents", ("vehicles", "first"))
+
 
 @dataclass(frozen=True)
 class Config:
@@ -175,8 +269,9 @@ class Config:
     grid: GridSpec = field(default_factory=GridSpec)
     pillars: PillarConfig = field(default_factory=PillarConfig)
     student: EncoderConfig = field(default_factory=EncoderConfig)
+    # Table 1 teacher: 2/2/2/2 SubM layers after each strided conv, 3 dense layers at stride 16.
     teacher: EncoderConfig = field(
-        default_factory=lambda: EncoderConfig(stage_layers=(2, 3, 3, 3), dense_layers=3)
+        default_factory=lambda: EncoderConfig(stage_layers=(2, 2, 2, 2), dense_layers=3)
     )
     compression: CompressionConfig = field(default_factory=CompressionConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
@@ -186,8 +281,52 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     data: DataConfig = field(default_factory=DataConfig)
 
+    def __post_init__(self) -> None:
+        # Cross-section checks: the message names the dotted key to change.
+        s, t = self.student, self.teacher
+        if t.neck_channels != s.neck_channels:
+            raise ConfigError(
+                f"teacher.neck_channels: {t.neck_channels} must equal student.neck_channels "
+                f"{s.neck_channels} (distillation compares the two neck features channel-wise)"
+            )
+        if t.neck_stride != s.neck_stride:
+            raise ConfigError(
+                f"teacher.neck_stride: {t.neck_stride} must equal student.neck_stride "
+                f"{s.neck_stride}"
+            )
+        if s.neck_channels % self.compression.ratio:
+            raise ConfigError(
+                f"compression.ratio: {self.compression.ratio} does not divide "
+                f"student.neck_channels {s.neck_channels}"
+            )
+        try:
+            self.grid.feature_shape(s.neck_stride)
+        except ConfigError as exc:
+            raise ConfigError(f"student.neck_stride: {exc}") from None
+        if self.train.teacher_mode == "frozen" and not self.train.teacher_checkpoint:
+            raise ConfigError(
+                "train.teacher_checkpoint: teacher_mode 'frozen' needs a checkpoint path")
+
+    @property
+    def feature_hw(self) -> tuple[int, int]:
+        """(H, W) of the neck / fusion / head maps."""
+        return self.grid.feature_shape(self.student.neck_stride)
+
     def to_dict(self) -> dict[str, Any]:
         return _to_plain(dataclasses.asdict(self))
+
+
+def _positive(obj: Any, names: tuple[str, ...]) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if isinstance(value, bool) or not value > 0:
+            raise ConfigError(f"{name}: must be positive, got {value!r}")
+
+
+def _choice(obj: Any, name: str, valid: tuple[str, ...]) -> None:
+    value = getattr(obj, name)
+    if value not in valid:
+        raise ConfigError(f"{name}: {value!r} is not one of {', '.join(valid)}")
 
 
 def _to_plain(value: Any) -> Any:
@@ -260,7 +399,7 @@ def _build(cls: type, values: dict[str, Any], prefix: str) -> Any:
     except ConfigError as exc:
         msg = str(exc)
         if prefix and not msg.startswith(prefix):
-            msg = f"{prefix}: {msg}"
+            msg = f"{prefix}.{msg}"  # section checks name their field: "fusion.heads: ..."
         raise ConfigError(msg) from None
 
 

@@ -1,0 +1,162 @@
+"""Training: consistent augmentation, the trainer end to end on the sample bags (checkpoints,
+metrics, resume, skip counts, TensorBoard), the CLI, and DDP on CPU (gloo, 2 processes)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_model_detector import random_sample
+
+from v2x_ahd_ros.config import GridSpec, TrainConfig
+from v2x_ahd_ros.model.checkpoint import load_checkpoint
+from v2x_ahd_ros.train.augment import Augmenter, similarity
+from v2x_ahd_ros.train.cli import main as train_main
+from v2x_ahd_ros.train.trainer import CountingCollate, SkipCounter, expand_bags
+
+ROOT = Path(__file__).resolve().parents[1]
+GRID = GridSpec(x_range=(-12.8, 12.8), y_range=(-6.4, 6.4), voxel=(0.4, 0.4))
+TRAIN_BAG = ROOT / "bags/sample_train_000"
+VAL_BAG = ROOT / "bags/sample_test_000"
+
+
+def to_ego(T: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    return cloud[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+@pytest.mark.parametrize("theta, flip, scale", [(0.4, False, 1.0), (-0.7, True, 1.04),
+                                                (math.pi / 4, True, 0.95), (0.0, True, 1.0)])
+def test_fused_cloud_equals_agents_moved_by_augmented_poses(theta, flip, scale):
+    s = random_sample(np.random.default_rng(5), 3, (20.0, 10.0))     # reaches past the grid
+    aug = Augmenter(TrainConfig(), GRID).apply(s, theta, flip, scale)
+    T = aug.T_ego_agent
+    assert np.allclose(T[0], np.eye(4), atol=1e-9)                   # ego stays the identity
+    for t in T:                                                      # poses stay rigid
+        assert np.allclose(t[:3, :3] @ t[:3, :3].T, np.eye(3), atol=1e-9)
+        assert np.linalg.det(t[:3, :3]) == pytest.approx(1.0)
+    moved = np.concatenate([to_ego(t, c) for t, c in zip(T, aug.clouds, strict=True)])
+    assert moved.shape == aug.fused[:, :3].shape
+    assert np.allclose(moved, aug.fused[:, :3], atol=1e-4)
+    # ... and equals the original fused cloud under G, cropped to the labelled (grid) range.
+    G = similarity(theta, flip, scale)
+    keep = ((s.fused[:, 0] >= GRID.x_range[0]) & (s.fused[:, 0] < GRID.x_range[1])
+            & (s.fused[:, 1] >= GRID.y_range[0]) & (s.fused[:, 1] < GRID.y_range[1]))
+    assert np.allclose(to_ego(G, s.fused[keep]), aug.fused[:, :3], atol=1e-4)
+    assert np.array_equal(aug.fused[:, 3], s.fused[keep, 3])         # intensity untouched
+
+
+@pytest.mark.parametrize("theta, flip, scale", [(0.9, False, 1.0), (-2.0, True, 1.05)])
+def test_gt_boxes_follow_their_points(theta, flip, scale):
+    rng = np.random.default_rng(1)
+    box = np.array([[3.0, -1.0, -1.0, 4.2, 1.8, 1.5, 0.5]])
+    s = random_sample(rng, 1, (5.0, 3.0))
+    s.gt_boxes = box
+    aug = Augmenter(TrainConfig(), GRID).apply(s, theta, flip, scale)
+    u = rng.uniform(-0.45, 0.45, (200, 3)) * box[0, 3:6]             # points inside the box
+    c, sn = np.cos(box[0, 6]), np.sin(box[0, 6])
+    pts = np.column_stack([box[0, 0] + c * u[:, 0] - sn * u[:, 1],
+                           box[0, 1] + sn * u[:, 0] + c * u[:, 1], box[0, 2] + u[:, 2]])
+    p = to_ego(similarity(theta, flip, scale), pts)
+    b = aug.gt_boxes[0]
+    d = p - b[:3]
+    c, sn = np.cos(b[6]), np.sin(b[6])
+    local = np.column_stack([c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1], d[:, 2]])
+    assert np.all(np.abs(local) <= b[3:6] / 2 + 1e-6)
+    assert b[3:6] == pytest.approx(box[0, 3:6] * scale)
+
+
+def test_augmentation_is_deterministic_per_sample_and_epoch():
+    s = random_sample(np.random.default_rng(2), 2, (10.0, 5.0))
+    a, b = Augmenter(TrainConfig(seed=3), GRID), Augmenter(TrainConfig(seed=3), GRID)
+    assert np.array_equal(a(s).fused, b(s).fused)
+    b.set_epoch(1)
+    assert not np.array_equal(a(s).fused, b(s).fused)
+    off = Augmenter(TrainConfig(augment_flip=False, augment_rotation_deg=0.0,
+                                augment_scale=(1.0, 1.0)), GRID)
+    assert off(s) is s
+
+
+def test_counting_collate_reports_missing_items():
+    s = random_sample(np.random.default_rng(0), 2, (5.0, 3.0))
+    c = CountingCollate(SkipCounter())
+    kind, missing, batch = c([None, s, None])
+    assert kind == "ok" and missing == 2 and batch.batch_size == 1
+    assert c([None, None]) == ("skip", 2)
+
+
+def tiny_yaml(tmp_path: Path, extra: str = "") -> Path:
+    p = tmp_path / "tiny.yaml"
+    p.write_text(f"""base: {ROOT / 'config/compact.yaml'}
+name: tiny
+grid: {{x_range: [-12.8, 12.8], y_range: [-6.4, 6.4], voxel: [0.4, 0.4]}}
+pillars: {{pfn_channels: 8, max_pillars: 4000}}
+student: {{stage_channels: [8, 8, 16, 16], dense_channels: 16, neck_channels: 24}}
+teacher: {{stage_channels: [8, 8, 16, 16], dense_channels: 16, neck_channels: 24}}
+compression: {{ratio: 4}}
+fusion: {{dim: 16}}
+data: {{ego_agents: first}}
+train: {{batch_size: 2, num_workers: 0, val_max_samples: 2, log_every: 1}}
+{extra}""")
+    return p
+
+
+def test_trainer_end_to_end_checkpoint_resume(tmp_path, capsys):
+    assert expand_bags([ROOT / "bags"]) == sorted(str(p) for p in (TRAIN_BAG, VAL_BAG))
+    cfg_path, out = tiny_yaml(tmp_path), tmp_path / "run"
+    args = ["--config", str(cfg_path), "--data", str(TRAIN_BAG), "--val", str(VAL_BAG),
+            "--out", str(out), "--epochs", "3", "--no-progress", "--device", "cpu"]
+    assert train_main(args + ["--max-iters", "2"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["iterations"] == 2 and summary["epochs_done"] == 1
+    assert summary["skipped"]["unreadable_samples"] == 0 and summary["skipped"]["samples_seen"] == 4
+    assert set(summary["last_val"]) == {"per_frame", "global_sort"}
+    model, cfg, info = load_checkpoint(out / "last.pt")
+    assert cfg.name == "tiny" and info["train_state"]["iteration"] == 2
+    assert "history" in info["metrics"] and info["metrics"]["skipped"]["nonfinite_steps"] == 0
+    assert (out / "best.pt").is_file()
+    assert any((out / "tb").iterdir())                                # TensorBoard events
+    w_before = next(model.head.parameters()).clone()
+    # Resume continues the iteration count and changes the weights.
+    assert train_main(args + ["--max-iters", "3", "--resume"]) == 0
+    m2, _, info2 = load_checkpoint(out / "last.pt")
+    assert info2["train_state"]["iteration"] == 3 and info2["train_state"]["epoch"] == 2
+    assert not torch.equal(w_before, next(m2.head.parameters()))
+    assert info2["model_id"] != info["model_id"]
+    capsys.readouterr()
+
+
+def test_cli_rejects_bad_config_with_key(tmp_path, capsys):
+    bad = tiny_yaml(tmp_path, "loss:\n  kd_region: nowhere\n")
+    rc = train_main(["--config", str(bad), "--data", str(TRAIN_BAG), "--out", str(tmp_path / "o")])
+    assert rc == 2 and "loss.kd_region" in capsys.readouterr().err
+    rc = train_main(["--config", str(tiny_yaml(tmp_path)), "--data", str(TRAIN_BAG),
+                     "--out", str(tmp_path / "o"), "--set", "fusion.method=v2vnet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "fusion.method" in err and "valid: max, msa" in err
+    rc = train_main(["--config", str(tiny_yaml(tmp_path)), "--data", str(tmp_path / "none"),
+                     "--out", str(tmp_path / "o")])
+    assert rc == 2 and "does not exist" in capsys.readouterr().err
+
+
+def test_ddp_two_processes_on_cpu(tmp_path):
+    out = tmp_path / "ddp"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           "-m", "v2x_ahd_ros.train.cli", "--config", str(tiny_yaml(tmp_path)),
+           "--data", str(TRAIN_BAG), "--out", str(out), "--epochs", "1", "--max-iters", "2",
+           "--no-progress", "--device", "cpu"]
+    res = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["iterations"] == 2
+    _, _, info = load_checkpoint(out / "last.pt")
+    assert info["metrics"]["world_size"] == 2
+    # Each rank saw its own half: rank 0's counter covers 2 iterations x batch 2.
+    assert summary["skipped"]["samples_seen"] == 4

@@ -1,0 +1,56 @@
+"""Multi-head self-attention fusion per BEV cell across agents (paper Sec. 3, Table 1).
+
+Per cell, the agents' features are tokens: Linear C -> dim (the "neck"), multi-head attention
+with distinct W_q/W_k/W_v (dim -> heads * head_dim each), scale 1/sqrt(head_dim), W_o
+(heads * head_dim -> dim), then Linear dim -> dim. The fused cell is the ego's output token, so
+only the ego's query is computed: identical to full self-attention read at the ego token, at
+1/L of the query cost. Keys of absent agents and of cells outside an agent's warped view are
+masked; the ego's own key is always valid, so every softmax has support.
+
+Paper: 384 -> 256, 3 heads. 256 is not divisible by 3: each head has round(256/3) = 85 channels
+(``FusionConfig.head_dim`` overrides), the concatenation (255) goes back to 256 through W_o.
+"""
+
+from __future__ import annotations
+
+import math
+
+from torch import Tensor, nn
+
+from ...config import FusionConfig
+from . import register_fusion
+from .base import FusionBase
+
+
+@register_fusion("msa")
+class MSAFusion(FusionBase):
+    def __init__(self, in_channels: int, cfg: FusionConfig) -> None:
+        super().__init__(in_channels, cfg)
+        self.heads = cfg.heads
+        self.head_dim = cfg.resolved_head_dim
+        inner = self.heads * self.head_dim
+        self.out_channels = cfg.dim
+        self.neck = nn.Linear(in_channels, cfg.dim)
+        self.w_q = nn.Linear(cfg.dim, inner)
+        self.w_k = nn.Linear(cfg.dim, inner)
+        self.w_v = nn.Linear(cfg.dim, inner)
+        self.w_o = nn.Linear(inner, cfg.dim)
+        self.proj = nn.Linear(cfg.dim, cfg.dim)
+        self.scale = 1.0 / math.sqrt(self.head_dim)
+
+    def fuse(self, x: Tensor, mask: Tensor) -> Tensor:
+        b, l, c, h, w = x.shape
+        # Tokens (N, L, C) with N = B * H * W cells; then everything is per-cell, vectorized.
+        tokens = self.neck(x.permute(0, 3, 4, 1, 2).reshape(b * h * w, l, c))   # (N, L, dim)
+        valid = mask.permute(0, 2, 3, 1).reshape(b * h * w, l)
+        n = tokens.shape[0]
+        q = self.w_q(tokens[:, 0]).view(n, 1, self.heads, self.head_dim)
+        k = self.w_k(tokens).view(n, l, self.heads, self.head_dim)
+        v = self.w_v(tokens).view(n, l, self.heads, self.head_dim)
+        # L is a handful of agents: broadcast-multiply + sum beats N tiny batched matmuls.
+        scores = (q * k).sum(-1) * self.scale                                   # (N, L, heads)
+        scores = scores.masked_fill(~valid[:, :, None], float("-inf"))
+        attn = scores.softmax(dim=1)
+        out = (attn[..., None] * v).sum(1).reshape(n, self.heads * self.head_dim)
+        out = self.proj(self.w_o(out))
+        return out.view(b, h, w, self.out_channels).permute(0, 3, 1, 2).contiguous()

@@ -1,0 +1,129 @@
+"""Anchor target assignment and the residual box coding of the peers (OpenCOOD / SECOND).
+
+Coding, anchor a = (xa, ya, za, la, wa, ha, ra), d = sqrt(la^2 + wa^2):
+    (xg - xa) / d, (yg - ya) / d, (zg - za) / ha, log(lg / la), log(wg / wa), log(hg / ha), rg - ra
+Assignment: IoU of axis-aligned BEV boxes (each box replaced by the axis-aligned rectangle that
+encloses its rotated footprint); positive if IoU > pos_iou or if the anchor is a GT's best anchor,
+negative if IoU < neg_iou, otherwise ignored. Direction bins resolve the 180 deg ambiguity left
+by the sine-difference yaw loss.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..config import AnchorConfig
+
+
+@dataclass
+class Targets:
+    """Per-anchor targets of a batch (anchors flattened as (H * W * A))."""
+
+    labels: Tensor      # (B, M) int64: 1 positive, 0 negative, -1 ignored
+    reg: Tensor         # (B, M, 7) float: encoded residuals (valid where labels == 1)
+    dir: Tensor         # (B, M) int64: direction bin of the matched GT (valid where labels == 1)
+    num_pos: Tensor     # (B,) int64
+
+
+def limit_period(angle: Tensor, offset: float = 0.5, period: float = math.pi) -> Tensor:
+    """angle - floor(angle / period + offset) * period: into [-offset*period, (1-offset)*period)."""
+    return angle - torch.floor(angle / period + offset) * period
+
+
+def bev_enclosing(boxes: Tensor) -> Tensor:
+    """(N, 7) -> (N, 4) axis-aligned [x1, y1, x2, y2] enclosing each rotated BEV footprint."""
+    c, s = torch.cos(boxes[:, 6]).abs(), torch.sin(boxes[:, 6]).abs()
+    hx = 0.5 * (boxes[:, 3] * c + boxes[:, 4] * s)
+    hy = 0.5 * (boxes[:, 3] * s + boxes[:, 4] * c)
+    return torch.stack([boxes[:, 0] - hx, boxes[:, 1] - hy, boxes[:, 0] + hx, boxes[:, 1] + hy], 1)
+
+
+def aligned_iou(a: Tensor, b: Tensor) -> Tensor:
+    """(N, 4) x (K, 4) axis-aligned rectangles -> (N, K) IoU."""
+    lt = torch.maximum(a[:, None, :2], b[None, :, :2])
+    rb = torch.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = (rb - lt).clamp(min=0).prod(-1)
+    area_a = (a[:, 2:] - a[:, :2]).prod(-1)
+    area_b = (b[:, 2:] - b[:, :2]).prod(-1)
+    return inter / (area_a[:, None] + area_b[None, :] - inter).clamp(min=1e-9)
+
+
+def encode_boxes(boxes: Tensor, anchors: Tensor) -> Tensor:
+    """(..., 7) GT boxes and matching anchors -> (..., 7) residuals."""
+    d = torch.sqrt(anchors[..., 3] ** 2 + anchors[..., 4] ** 2)
+    return torch.stack([
+        (boxes[..., 0] - anchors[..., 0]) / d,
+        (boxes[..., 1] - anchors[..., 1]) / d,
+        (boxes[..., 2] - anchors[..., 2]) / anchors[..., 5],
+        torch.log(boxes[..., 3] / anchors[..., 3]),
+        torch.log(boxes[..., 4] / anchors[..., 4]),
+        torch.log(boxes[..., 5] / anchors[..., 5]),
+        boxes[..., 6] - anchors[..., 6],
+    ], dim=-1)
+
+
+def decode_boxes(residuals: Tensor, anchors: Tensor) -> Tensor:
+    """Inverse of ``encode_boxes`` (yaw not yet direction-corrected)."""
+    d = torch.sqrt(anchors[..., 3] ** 2 + anchors[..., 4] ** 2)
+    r = residuals
+    return torch.stack([
+        r[..., 0] * d + anchors[..., 0],
+        r[..., 1] * d + anchors[..., 1],
+        r[..., 2] * anchors[..., 5] + anchors[..., 2],
+        torch.exp(r[..., 3].clamp(max=6.0)) * anchors[..., 3],
+        torch.exp(r[..., 4].clamp(max=6.0)) * anchors[..., 4],
+        torch.exp(r[..., 5].clamp(max=6.0)) * anchors[..., 5],
+        r[..., 6] + anchors[..., 6],
+    ], dim=-1)
+
+
+def direction_bin(yaw: Tensor, dir_offset: float) -> Tensor:
+    """0 if yaw lies in [offset, offset + pi) (mod 2 pi), else 1."""
+    rot = limit_period(yaw - dir_offset, 0.0, 2 * math.pi)
+    return torch.floor(rot / math.pi).clamp(0, 1).long()
+
+
+def apply_direction(yaw: Tensor, dir_label: Tensor, dir_offset: float) -> Tensor:
+    """Fold a regressed yaw into the half turn that ``dir_label`` selects; result in (-pi, pi]."""
+    rot = limit_period(yaw - dir_offset, 0.0, math.pi)
+    out = rot + dir_offset + math.pi * dir_label.to(yaw.dtype)
+    return limit_period(out, 0.5, 2 * math.pi)
+
+
+def assign_targets(anchors: Tensor, gt_boxes: list[Tensor], cfg: AnchorConfig,
+                   dir_offset: float) -> Targets:
+    """Targets for flattened (M, 7) anchors and one (K_b, 7) GT tensor per sample."""
+    m = anchors.shape[0]
+    anchor_bev = bev_enclosing(anchors)
+    labels, regs, dirs = [], [], []
+    for gt in gt_boxes:  # loop over the batch only; everything per anchor is vectorized
+        gt = gt.to(anchors)
+        lab = torch.zeros(m, dtype=torch.long, device=anchors.device)
+        reg = anchors.new_zeros(m, 7)
+        dr = torch.zeros(m, dtype=torch.long, device=anchors.device)
+        if gt.shape[0]:
+            iou = aligned_iou(anchor_bev, bev_enclosing(gt))           # (M, K)
+            best_iou, best_gt = iou.max(dim=1)
+            lab[(best_iou >= cfg.neg_iou) & (best_iou <= cfg.pos_iou)] = -1
+            pos = best_iou > cfg.pos_iou
+            # Every GT keeps its best anchor(s), even when the IoU is below pos_iou.
+            gt_best = iou.max(dim=0).values                            # (K,)
+            forced = (iou == gt_best[None]) & (gt_best[None] > 0)       # (M, K)
+            has_forced = forced.any(dim=1)
+            forced_gt = torch.where(forced, iou.new_ones(()), iou.new_zeros(())).argmax(dim=1)
+            best_gt = torch.where(has_forced & ~pos, forced_gt, best_gt)
+            pos = pos | has_forced
+            lab[pos] = 1
+            matched = gt[best_gt[pos]]
+            reg[pos] = encode_boxes(matched, anchors[pos])
+            dr[pos] = direction_bin(matched[:, 6], dir_offset)
+        labels.append(lab)
+        regs.append(reg)
+        dirs.append(dr)
+    lab_t = torch.stack(labels)
+    return Targets(labels=lab_t, reg=torch.stack(regs), dir=torch.stack(dirs),
+                   num_pos=(lab_t == 1).sum(dim=1))

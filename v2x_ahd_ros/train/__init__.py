@@ -1,0 +1,1 @@
+"""Training: augmentation (``augment``), the loop (``trainer``), ``v2x-ahd-train`` (``cli``)."""

@@ -1,0 +1,132 @@
+"""Global augmentation of a cooperative sample, consistent across teacher, students and GT.
+
+The augmentation is a similarity G = R(theta) F S in the ego frame (S: scale about the ego origin,
+F: optional flip y -> -y about the ego x axis, R: rotation about z). Applied to the fused cloud
+and the GT boxes directly. A per-agent cloud lives in its own sensor frame, so it cannot simply
+be multiplied by G without breaking its pose; instead every agent's cloud gets the same G in
+its *own* frame and its pose becomes T' = G T G^-1. Then
+
+    T' p'_a = G T G^-1 G p_a = G (T p_a),
+
+i.e. the fused cloud equals the per-agent clouds moved by the augmented poses, T' is still rigid
+(F and S conjugate a rigid motion into a rigid motion), and the ego's T stays the identity.
+
+Rotation and down-scaling would pull points from outside the labelled range (GT exists only
+inside the grid) into view without labels, teaching the model to suppress real objects; so all
+points whose ego-frame position lies outside the grid's x/y range are cropped before G is
+applied, with the same rule for the fused cloud and every agent's cloud.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import zlib
+from typing import Any
+
+import numpy as np
+
+from ..config import GridSpec, TrainConfig
+
+
+def similarity(theta: float, flip: bool, scale: float) -> np.ndarray:
+    """4x4 G = R(theta) @ F @ S."""
+    c, s = math.cos(theta), math.sin(theta)
+    r = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
+    f = np.diag([1.0, -1.0 if flip else 1.0, 1.0, 1.0])
+    return r @ f @ np.diag([scale, scale, scale, 1.0])
+
+
+def transform_cloud(G: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    out = cloud.copy()
+    out[:, :3] = (cloud[:, :3].astype(np.float64) @ G[:3, :3].T + G[:3, 3]).astype(cloud.dtype)
+    return out
+
+
+def transform_gt(boxes: np.ndarray, theta: float, flip: bool, scale: float) -> np.ndarray:
+    """(K, 7) boxes under G: centre moved, sizes scaled, yaw mirrored then rotated."""
+    G = similarity(theta, flip, scale)
+    out = boxes.astype(np.float64).copy()
+    out[:, :3] = boxes[:, :3] @ G[:3, :3].T + G[:3, 3]
+    out[:, 3:6] = boxes[:, 3:6] * scale
+    yaw = -boxes[:, 6] if flip else boxes[:, 6]
+    out[:, 6] = np.arctan2(np.sin(yaw + theta), np.cos(yaw + theta))
+    return out.astype(boxes.dtype)
+
+
+def conjugate_poses(G: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """(A, 4, 4) T' = G T G^-1, re-orthonormalized against float drift."""
+    out = G[None] @ T.astype(np.float64) @ np.linalg.inv(G)[None]
+    u, _, vt = np.linalg.svd(out[:, :3, :3])
+    out[:, :3, :3] = u @ vt
+    return out
+
+
+def in_range_xy(xy: np.ndarray, grid: GridSpec) -> np.ndarray:
+    return ((xy[:, 0] >= grid.x_range[0]) & (xy[:, 0] < grid.x_range[1])
+            & (xy[:, 1] >= grid.y_range[0]) & (xy[:, 1] < grid.y_range[1]))
+
+
+class Augmenter:
+    """Callable transform for ``CoopDataset(transform=...)``.
+
+    Randomness is a function of (seed, epoch, scenario, stamp, ego) alone, so a run is
+    reproducible whatever the worker count or sampling order; call ``set_epoch`` each epoch.
+    """
+
+    def __init__(self, cfg: TrainConfig, grid: GridSpec, seed: int | None = None) -> None:
+        self.cfg = cfg
+        self.grid = grid
+        self.seed = cfg.seed if seed is None else seed
+        self.epoch = 0
+        # GT boxes whose centre left the grid after augmentation (in this process: DataLoader
+        # workers keep their own count). Not samples: every sample is still trained on.
+        self.boxes_dropped = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    @property
+    def active(self) -> bool:
+        c = self.cfg
+        return c.augment_flip or c.augment_rotation_deg > 0 or tuple(c.augment_scale) != (1.0, 1.0)
+
+    def rng_for(self, sample: Any) -> np.random.Generator:
+        key = [self.seed, self.epoch, zlib.crc32(str(sample.scenario).encode()),
+               int(sample.stamp_ns) % (1 << 32), int(sample.stamp_ns) >> 32 & 0xFFFFFFFF,
+               zlib.crc32(str(sample.ego).encode())]
+        return np.random.default_rng(key)
+
+    def draw(self, rng: np.random.Generator) -> tuple[float, bool, float]:
+        c = self.cfg
+        flip = bool(c.augment_flip and rng.random() < 0.5)
+        max_rot = math.radians(c.augment_rotation_deg)
+        theta = float(rng.uniform(-max_rot, max_rot)) if max_rot > 0 else 0.0
+        lo, hi = c.augment_scale
+        scale = float(rng.uniform(lo, hi)) if hi > lo else float(lo)
+        return theta, flip, scale
+
+    def __call__(self, sample: Any) -> Any:
+        if not self.active:
+            return sample
+        return self.apply(sample, *self.draw(self.rng_for(sample)))
+
+    def apply(self, sample: Any, theta: float, flip: bool, scale: float) -> Any:
+        G = similarity(theta, flip, scale)
+        T = np.asarray(sample.T_ego_agent, dtype=np.float64)
+        clouds = []
+        for cloud, T_a in zip(sample.clouds, T, strict=True):
+            ego_xy = cloud[:, :2].astype(np.float64) @ T_a[:2, :2].T + T_a[:2, 3]
+            clouds.append(transform_cloud(G, cloud[in_range_xy(ego_xy, self.grid)]))
+        fused = sample.fused[in_range_xy(sample.fused[:, :2], self.grid)]
+        gt = transform_gt(np.asarray(sample.gt_boxes), theta, flip, scale)
+        keep = in_range_xy(gt[:, :2], self.grid)
+        self.boxes_dropped += int((~keep).sum())
+        changes: dict[str, Any] = dict(
+            clouds=clouds, fused=transform_cloud(G, fused),
+            T_ego_agent=conjugate_poses(G, T).astype(np.asarray(sample.T_ego_agent).dtype),
+            gt_boxes=gt[keep],
+        )
+        if getattr(sample, "gt_ids", None) is not None:
+            changes["gt_ids"] = np.asarray(sample.gt_ids)[keep]
+        return dataclasses.replace(sample, **changes)
