@@ -16,6 +16,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .compression import wire_dtype
 from .detector import V2XAHD
 from .head import Detections, empty_detections
 
@@ -35,6 +36,12 @@ def boxes_to_ego(boxes: Tensor, T_ego_agent: Tensor) -> Tensor:
     return out.to(boxes.dtype)
 
 
+def _on_wire(model: V2XAHD, points: Tensor, n_agents: int) -> Tensor:
+    """The encoder output as the receiver decodes it: cast to the wire dtype and back, so that
+    offline numbers equal what the live nodes compute from the messages."""
+    return model.encode(points, n_agents).to(wire_dtype(model.cfg.compression)).float()
+
+
 @torch.inference_mode()
 def detect_batch(model: V2XAHD, batch: Any, mode: str = "intermediate") -> list[Detections]:
     """Detections per sample of a collated CoopBatch."""
@@ -48,7 +55,7 @@ def detect_batch(model: V2XAHD, batch: Any, mode: str = "intermediate") -> list[
     points = batch.points.to(dev)
     n_agents = int(record_len.sum())
     if mode == "intermediate":
-        wire = model.encode(points, n_agents)
+        wire = _on_wire(model, points, n_agents)
         return model.predict(model.decode_fuse_detect(wire, record_len, batch.T_ego_agent))
     start = torch.cumsum(record_len, 0) - record_len
     if mode == "none":
@@ -59,11 +66,11 @@ def detect_batch(model: V2XAHD, batch: Any, mode: str = "intermediate") -> list[
         sel = remap[agent] >= 0
         pts = points[sel].clone()
         pts[:, 0] = remap[agent[sel]].to(pts.dtype)
-        wire = model.encode(pts, bsz)
+        wire = _on_wire(model, pts, bsz)
         eye = torch.eye(4, device=dev).expand(bsz, 4, 4)
         return model.predict(model.decode_fuse_detect(wire, torch.ones_like(record_len), eye))
     # late
-    wire = model.encode(points, n_agents)
+    wire = _on_wire(model, points, n_agents)
     eye = torch.eye(4, device=dev).expand(n_agents, 4, 4)
     per_agent = model.predict(model.decode_fuse_detect(wire, torch.ones(n_agents, dtype=torch.long,
                                                                         device=dev), eye))

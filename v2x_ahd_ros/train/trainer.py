@@ -210,8 +210,8 @@ class Trainer:
             self.sampler: Any = DistributedSampler(self.train_set, num_replicas=self.world,
                                                    rank=self.rank, shuffle=True, seed=tc.seed)
         else:
-            gen = torch.Generator().manual_seed(tc.seed)
-            self.sampler = RandomSampler(self.train_set, generator=gen)
+            self._gen = torch.Generator().manual_seed(tc.seed)
+            self.sampler = RandomSampler(self.train_set, generator=self._gen)
         self.loader = DataLoader(self.train_set, batch_size=tc.batch_size, sampler=self.sampler,
                                  num_workers=tc.num_workers, collate_fn=CountingCollate(self.skips),
                                  drop_last=False, persistent_workers=tc.num_workers > 0)
@@ -357,8 +357,12 @@ class Trainer:
         metrics: dict[str, Any] = {}
         self.model.train()
         while self.epoch < self.epochs and not self._done():
+            # The sample order is a function of (seed, epoch), so a resumed run continues with
+            # the order the uninterrupted run would have had.
             if isinstance(self.sampler, DistributedSampler):
                 self.sampler.set_epoch(self.epoch)
+            else:
+                self._gen.manual_seed(self.cfg.train.seed * 1000 + self.epoch)
             self.augmenter.set_epoch(self.epoch)
             sums: dict[str, float] = {}
             steps = 0
