@@ -14,17 +14,6 @@ from v2x_ahd_ros.model.backbones import BACKBONES, SparePillarBackbone, build_ba
 from v2x_ahd_ros.model.encoder import Encoder, EncoderOutput, build_encoder
 from v2x_ahd_ros.model.sparse_conv import SparseConv2d, SparseTensor, SubMConv2d
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # tiny workloads on a shared 2-core machine: 2 OpenMP threads spin-wait against other
-    # processes and run up to 100x slower than 1 thread
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 PAPER_GRID = GridSpec()  # 704 x 192 cells
 COMPACT_GRID = GridSpec(x_range=(-51.2, 51.2), y_range=(-25.6, 25.6), voxel=(0.4, 0.4))
 TINY_GRID = GridSpec(x_range=(-12.8, 12.8), y_range=(-6.4, 6.4), voxel=(0.4, 0.4))  # 64 x 32

@@ -146,7 +146,6 @@ def test_checkpoint_on_bags_runs_the_model_through_the_training_view(tmp_path, c
     from v2x_ahd_ros.model.inference import predict_samples
 
     torch.manual_seed(0)
-    torch.set_num_threads(1)
     enc = EncoderConfig(stage_channels=(8, 16, 16, 16), stage_layers=(1, 1, 1, 1),
                         dense_channels=16, dense_layers=1, neck_channels=32)
     # An untrained model scores ~prior; a low threshold gives it detections to evaluate.

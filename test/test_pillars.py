@@ -15,17 +15,6 @@ from v2x_ahd_ros.model.pillars import (
     scatter_to_bev,
 )
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # tiny workloads on a shared 2-core machine: 2 OpenMP threads spin-wait against other
-    # processes and run up to 100x slower than 1 thread
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 GRID = GridSpec(x_range=(-6.4, 6.4), y_range=(-3.2, 3.2), z_range=(-3.0, 1.0), voxel=(0.4, 0.4))
 
 

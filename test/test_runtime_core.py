@@ -24,7 +24,6 @@ T0 = 1_000_000_000
 
 @pytest.fixture(scope="module")
 def runner(tmp_path_factory) -> ModelRunner:
-    torch.set_num_threads(2)
     ck = make_random_checkpoint(tmp_path_factory.mktemp("ck") / "tiny.pt")
     return ModelRunner.from_checkpoint(ck, device="cpu")
 

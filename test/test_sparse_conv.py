@@ -20,16 +20,6 @@ from v2x_ahd_ros.model.sparse_conv import (
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # tiny workloads on a shared 2-core machine: 2 OpenMP threads spin-wait against other
-    # processes and run up to 100x slower than 1 thread
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 def random_sites(b: int, h: int, w: int, c: int, p: float, seed: int, dtype=torch.float32):
     """A sparse input with active sites on every border (edge handling) and in every sample."""
     g = torch.Generator().manual_seed(seed)

@@ -134,9 +134,7 @@ class EncoderCore:
         if params.mode != "early" and runner is None:
             raise ValueError(f"mode '{params.mode}' needs a model (checkpoint)")
         if params.mode == "intermediate" and spec is None:
-            spec = FeatureSpec.from_grid(runner.feature_shape, runner.cfg.grid,
-                                         runner.feature_stride, runner.model_id,
-                                         runner.wire_dtype)
+            spec = runner.feature_spec()
         self.spec = spec
         self.poses = PoseBuffer()
         self.sequence = 0

@@ -150,9 +150,7 @@ class FusionCore:
         if params.mode != "late" and runner is None:
             raise ValueError(f"mode '{params.mode}' needs a model (checkpoint)")
         if params.mode == "intermediate" and spec is None:
-            spec = FeatureSpec.from_grid(runner.feature_shape, runner.cfg.grid,
-                                         runner.feature_stride, runner.model_id,
-                                         runner.wire_dtype)
+            spec = runner.feature_spec()
         self.spec = spec
         self.cfg = cfg if cfg is not None else (runner.cfg if runner is not None else None)
         if params.mode == "late" and self.cfg is None:

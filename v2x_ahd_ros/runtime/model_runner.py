@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from v2x_ahd_ros.features import wire_roundtrip
+from v2x_ahd_ros.features import FeatureSpec, wire_roundtrip
 
 __all__ = ["ModelRunner", "Timings", "resolve_device"]
 
@@ -116,6 +116,11 @@ class ModelRunner:
     @property
     def feature_stride(self) -> int:
         return int(self.cfg.grid.ny // self.feature_shape[1])
+
+    def feature_spec(self) -> FeatureSpec:
+        """What this model's feature messages carry (shape, grid, model id, wire dtype)."""
+        return FeatureSpec.from_grid(self.feature_shape, self.cfg.grid, self.feature_stride,
+                                     self.model_id, self.wire_dtype)
 
     def warmup(self, stages: tuple[str, ...]) -> None:
         """Run ``encode`` / ``fuse`` / ``early`` once on a small cloud, so the first real sweep
