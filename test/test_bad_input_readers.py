@@ -284,3 +284,70 @@ def test_out_of_order_recording_grouped_by_header_stamp(tmp_path: Path) -> None:
     index = r.scan()
     fr = r.frame_at(index[1].stamp_ns, index[1].log_range)
     np.testing.assert_array_equal(fr.clouds["rsu_0"], frames[1].clouds["rsu_0"])
+
+
+def _pose_raw(stamp: int, x: float) -> bytes:
+    t = get_typestore().types
+    msg = t["geometry_msgs/msg/PoseStamped"](
+        header=t["std_msgs/msg/Header"](
+            stamp=t["builtin_interfaces/msg/Time"](sec=stamp // 10**9, nanosec=stamp % 10**9),
+            frame_id="map"),
+        pose=t["geometry_msgs/msg/Pose"](
+            position=t["geometry_msgs/msg/Point"](x=x, y=0, z=1.8),
+            orientation=t["geometry_msgs/msg/Quaternion"](x=0, y=0, z=0, w=1)))
+    return get_typestore().serialize_cdr(msg, "geometry_msgs/msg/PoseStamped")
+
+
+def test_one_bad_gt_id_does_not_drop_the_frames_boxes(tmp_path: Path) -> None:
+    # '--5' passed the old isdigit() test, then int() raised and every box of the frame was lost.
+    boxes = np.array([[1, 2, 0, 4, 2, 1.5, 0], [8, 2, 0, 4, 2, 1.5, 0.5], [8, 9, 0, 4, 2, 1.5, 1]])
+    with ScenarioWriter(tmp_path / "ids", AGENTS) as w:
+        w.write_agents()
+        w.write_sweep("cav_0", T0, _pts(8, 0), np.eye(4))
+        w.write_ground_truth(T0, boxes, ["7", "--5", "1.5"], ["car", "van", "bus"])
+    r = BagReader(tmp_path / "ids")
+    (fr,) = list(r.frames())
+    assert fr.gt_ids.tolist() == [7, -1, -1]
+    np.testing.assert_allclose(fr.gt_boxes, boxes, atol=1e-12)
+    assert r.stats.counts["bad_gt_id"] == 1 and r.stats.counts["bad_gt"] == 0
+
+
+def test_unknown_cdr_encapsulation_is_reported_not_given_a_bogus_stamp(tmp_path: Path) -> None:
+    raw = bytearray(_raw_cloud(T0 + DT, "cav_0/lidar"))
+    raw[1] = 0x07                      # XCDR2 LE id: the stamp bytes would be read big-endian
+
+    def extra(w: ScenarioWriter, k: int, stamp: int) -> None:
+        if k == 1:
+            w.write_raw(points_topic("cav_0"), CLOUD_TYPE, stamp, bytes(raw))
+
+    r = BagReader(_write(tmp_path / "xcdr2", n_frames=3, extra=extra))
+    frames = list(r.frames())
+    assert [f.stamp_ns for f in frames] == [T0, T0 + DT, T0 + 2 * DT]   # no extra frame
+    assert r.stats.counts["undecodable"] == 1
+    assert any("/cav_0/lidar/points" in m and "encapsulation 0x0007" in m
+               for m in r.stats.warnings)
+
+
+def test_scan_drops_non_finite_poses_like_frames(tmp_path: Path) -> None:
+    with ScenarioWriter(tmp_path / "nanpose", AGENTS) as w:
+        w.write_agents()
+        for k in range(2):
+            stamp = T0 + k * DT
+            w.write_sweep("rsu_0", stamp, _pts(8, k), se3([0, 0, 5.0]))
+            w.write_raw(points_topic("cav_0"), CLOUD_TYPE, stamp, _raw_cloud(stamp, "cav_0/lidar"))
+            w.write_raw("/cav_0/pose", "geometry_msgs/msg/PoseStamped", stamp,
+                        _pose_raw(stamp, float("nan") if k == 1 else 1.0))
+    r = BagReader(tmp_path / "nanpose")
+    index = r.scan()
+    assert [sorted(fi.sweeps) for fi in index] == [["cav_0", "rsu_0"], ["rsu_0"]]
+    assert all(np.isfinite(T).all() for fi in index for T in fi.poses.values())
+    assert any("non-finite pose" in m and str(T0 + DT) in m for m in r.stats.warnings)
+    assert set(r.frame_at(index[1].stamp_ns).clouds) == set(index[1].sweeps)
+
+
+def test_bad_intensity_scale_fails_at_construction(tmp_path: Path) -> None:
+    path = _write(tmp_path / "scale", n_frames=1)
+    with pytest.raises(ValueError, match="intensity_scale"):
+        BagReader(path, intensity_scale="max")
+    with pytest.raises(ValueError, match="positive"):
+        BagReader(path, intensity_scale=0)

@@ -281,3 +281,32 @@ def test_fill_detection_array_on_default_constructible_messages() -> None:
     assert ds.classes == ["car", "bus"] and ds.ids == ["11", "12"]
     with pytest.raises(ValueError, match="2 boxes but 1 scores"):
         fill_detection_array(Arr(), 0, "x", boxes, [0.9], None, None, Det, HypWithPose)
+
+
+def test_failed_open_closes_and_removes_the_new_bag(tmp_path: Path) -> None:
+    from rosbags.typesys import Stores
+    from rosbags.typesys import get_typestore as plain_store
+
+    path = tmp_path / "no_types"
+    # A stock typestore has no v2x_ahd_msgs: open() fails at the first connection. It used to
+    # leave the writer (and its .mcap) open and the directory behind, refusing every rerun.
+    with pytest.raises(BagWriteError, match="AgentList is not registered"):
+        with ScenarioWriter(path, AGENTS[:1], typestore=plain_store(Stores.ROS2_JAZZY)):
+            pass
+    assert not path.exists()
+    with ScenarioWriter(path, AGENTS[:1]) as w:   # the rerun is accepted
+        w.write_sweep("cav_0", T0, np.zeros((2, 4), np.float32), np.eye(4))
+    assert (path / "metadata.yaml").exists()
+
+
+def test_writer_errors_name_bag_topic_and_stamp(tmp_path: Path) -> None:
+    w = ScenarioWriter(tmp_path / "errs", AGENTS[:1])
+    with pytest.raises(BagWriteError, match="not open"):
+        w.write_raw("/chatter", "std_msgs/msg/String", T0, b"")
+    with w:
+        with pytest.raises(ValueError, match=r"/cav_0/lidar/points @ 1.*\(N, 4\).*\(5, 3\)"):
+            w.write_sweep("cav_0", T0, np.zeros((5, 3), np.float32), np.eye(4))
+        with pytest.raises(ValueError, match=r"errs: /ground_truth/objects @ 1.*non-finite"):
+            w.write_ground_truth(T0, np.full((1, 7), np.nan), [1], ["car"])
+    with pytest.raises(BagWriteError, match="errs: topic /cav_0/lidar/points: writer is not open"):
+        w.write_sweep("cav_0", T0, np.zeros((2, 4), np.float32), np.eye(4))   # after close

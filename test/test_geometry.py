@@ -156,3 +156,30 @@ def test_points_in_boxes_counts_rotated_boxes() -> None:
     np.testing.assert_array_equal(g.points_in_boxes(pts, boxes), [2, 1])
     np.testing.assert_array_equal(g.points_in_boxes(pts, boxes, block=2), [2, 1])
     assert g.points_in_boxes(np.zeros((0, 3)), boxes).tolist() == [0, 0]
+
+
+def test_quat_to_yaw_of_non_unit_quaternions() -> None:
+    yaw = np.array([0.3, 2.5, -1.2, -3.0])
+    q = g.yaw_to_quat(yaw)
+    unit = g.quat_to_yaw(q)
+    x, y, z, w = q.T   # the unit closed form, unchanged for unit input (bit for bit)
+    np.testing.assert_array_equal(unit, np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+    # Scaled quaternions (seen from other tools) must give the same yaw; the old closed form
+    # returned 0.96 rad for yaw 0.3 scaled by 2.
+    np.testing.assert_allclose(g.quat_to_yaw(q * np.array([[2.0], [0.5], [3.0], [1e-3]])), yaw,
+                               atol=1e-12)
+    assert g.quat_to_yaw(np.zeros(4)) == 0.0
+
+
+def test_points_in_boxes_many_boxes_matches_brute_force() -> None:
+    rng = np.random.default_rng(3)
+    boxes = np.column_stack([rng.uniform(-20, 20, (2500, 3)), rng.uniform(0.5, 4, (2500, 3)),
+                             rng.uniform(-np.pi, np.pi, 2500)])
+    pts = rng.uniform(-20, 20, (1000, 3)).astype(np.float32)   # > one block for 2500 boxes
+    d = pts[:, None, :].astype(np.float64) - boxes[None, :, :3]
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    lx, ly = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
+    ref = ((np.abs(lx) <= boxes[:, 3] / 2) & (np.abs(ly) <= boxes[:, 4] / 2)
+           & (np.abs(d[..., 2]) <= boxes[:, 5] / 2)).sum(axis=0)
+    assert ref.sum() > 0
+    np.testing.assert_array_equal(g.points_in_boxes(pts, boxes), ref)

@@ -258,3 +258,29 @@ def test_pcd_errors_name_the_file(tmp_path: Path) -> None:
         read_pcd(p)
     with pytest.raises(PcdError, match="cannot read"):
         read_pcd(tmp_path / "nope.pcd")
+
+
+def test_ascii_pcd_rgb_after_a_multi_count_field(tmp_path: Path) -> None:
+    # The rgb column of an ASCII file comes after every element of the fields before it; the
+    # reader used to re-read it at the field's index (here the first normal component).
+    rng = np.random.default_rng(5)
+    xyz = rng.uniform(-20, 20, (12, 3))
+    inten = rng.integers(0, 256, 12) / 255.0
+    rgb = _pack(inten)
+    normal = rng.uniform(-1, 1, (12, 3))
+    head = ("VERSION 0.7\nFIELDS x y z normal rgb\nSIZE 4 4 4 4 4\nTYPE F F F F F\n"
+            "COUNT 1 1 1 3 1\nWIDTH 12\nHEIGHT 1\nPOINTS 12\nDATA ascii\n")
+    rows = [" ".join(f"{v:.9g}" for v in (*p, *nv)) + f" {c:.9e}"
+            for p, nv, c in zip(xyz, normal, rgb, strict=True)]
+    p = tmp_path / "n.pcd"
+    p.write_text(head + "\n".join(rows) + "\n")
+    got = read_pcd(p)
+    np.testing.assert_allclose(got[:, :3], xyz, atol=1e-5)
+    np.testing.assert_allclose(got[:, 3], inten, atol=1e-6)
+
+
+def test_pcd_bad_point_count_is_a_named_error(tmp_path: Path) -> None:
+    p = tmp_path / "neg.pcd"
+    p.write_text("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nPOINTS -3\nDATA binary\n")
+    with pytest.raises(PcdError, match="neg.pcd: malformed header"):
+        read_pcd(p)

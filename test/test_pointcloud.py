@@ -182,6 +182,10 @@ def _good() -> pc.CloudFields:
      "unknown datatype 9"),
     (lambda c: setattr(c, "fields", c.fields + [PointFieldSpec("x", 0, 7, 1)]),
      "duplicate field 'x'"),
+    # numpy builds overlapping structured dtypes without complaint; the cloud must not be read
+    (lambda c: setattr(c, "fields", c.fields[:1] + [PointFieldSpec("y", 2, 7, 1)] + c.fields[2:]),
+     "fields overlap: 'x'.*'y'"),
+    (lambda c: setattr(c, "point_step", 1 << 31), "not a usable point size"),
 ])
 def test_malformed_clouds_raise_named_errors(mutate, match: str) -> None:
     c = _good()
@@ -196,3 +200,37 @@ def test_builder_rejects_bad_input() -> None:
     arr = np.zeros(4, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
     with pytest.raises(ValueError, match="point_step"):
         pc.structured_to_cloud_fields(arr, point_step=8)
+
+
+def test_huge_row_step_with_short_last_row_is_read_without_padding_copy() -> None:
+    # A corrupt row_step (the last row's padding may legally be absent) used to allocate
+    # height * row_step bytes: a MemoryError that no reader catches.
+    c = _good()
+    ref, _ = pc.cloud_to_xyzi(c)
+    c.row_step = 1 << 42
+    out, stats = pc.cloud_to_xyzi(c)
+    np.testing.assert_array_equal(out, ref)
+    assert stats.n_in == 6
+
+
+def test_padded_rows_of_an_organized_cloud_are_skipped() -> None:
+    rng = np.random.default_rng(11)
+    pts = _xyzi(6, rng)
+    arr = np.zeros(6, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
+    for k, n in enumerate(("x", "y", "z", "intensity")):
+        arr[n] = pts[:, k]
+    cf = pc.structured_to_cloud_fields(arr, height=2, row_padding=7)
+    cf.data = cf.data[:-7]          # the last row's padding is absent
+    out, _ = pc.cloud_to_xyzi(cf)
+    np.testing.assert_array_equal(out, pts)
+
+
+def test_multidimensional_numpy_payload_is_flattened() -> None:
+    pts = _xyzi(6, np.random.default_rng(12))
+    arr = np.zeros(6, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
+    for k, n in enumerate(("x", "y", "z", "intensity")):
+        arr[n] = pts[:, k]
+    cf = pc.structured_to_cloud_fields(arr, height=2, row_padding=8)
+    cf.data = np.frombuffer(cf.data, np.float32).reshape(2, -1)   # one float32 row per cloud row
+    out, _ = pc.cloud_to_xyzi(cf)
+    np.testing.assert_array_equal(out, pts)

@@ -143,8 +143,12 @@ def yaw_to_quat(yaw: Any) -> np.ndarray:
 
 
 def quat_to_yaw(q: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternion xyzw -> yaw of the rotated x axis projected on the ground plane."""
+    """(..., 4) quaternion xyzw (need not be unit) -> yaw of the rotated x axis on the ground."""
     q = np.asarray(q, dtype=np.float64)
+    # The closed form below assumes |q| = 1; rescale only the quaternions that are not unit so
+    # unit ones (everything this project writes) give bit-identical yaws. Zero stays yaw 0.
+    n2 = (q * q).sum(axis=-1, keepdims=True)
+    q = np.where((np.abs(n2 - 1.0) > 1e-9) & (n2 > 0), q / np.sqrt(np.where(n2 > 0, n2, 1.0)), q)
     x, y, z, w = np.moveaxis(q, -1, 0)
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
@@ -331,7 +335,8 @@ def corners_to_boxes(corners: np.ndarray) -> np.ndarray:
 def points_in_boxes(points: np.ndarray, boxes: np.ndarray, block: int = 65536) -> np.ndarray:
     """(K,) number of points (M, >=3) inside each upright box (K, 7), both in one frame.
 
-    Vectorized over points x boxes in blocks of ``block`` points to bound memory.
+    Vectorized over points x boxes in blocks of at most ``block`` points, fewer when there are
+    many boxes, so one block's (m, K, 3) float64 temporaries stay around 50 MB.
     """
     b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     p = np.asarray(points)[:, :3]
@@ -340,8 +345,9 @@ def points_in_boxes(points: np.ndarray, boxes: np.ndarray, block: int = 65536) -
         return counts
     c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
     half = b[:, 3:6] / 2
-    for i in range(0, p.shape[0], block):  # blocks of points, each fully vectorized
-        d = p[i:i + block, None, :].astype(np.float64) - b[None, :, :3]     # (m, K, 3)
+    step = max(1, min(int(block), (1 << 21) // b.shape[0]))
+    for i in range(0, p.shape[0], step):  # blocks of points, each fully vectorized
+        d = p[i:i + step, None, :].astype(np.float64) - b[None, :, :3]      # (m, K, 3)
         lx = d[..., 0] * c + d[..., 1] * s                                 # rotate by -yaw
         ly = -d[..., 0] * s + d[..., 1] * c
         inside = ((np.abs(lx) <= half[:, 0]) & (np.abs(ly) <= half[:, 1])

@@ -89,7 +89,8 @@ def _attr(obj: Any, name: str) -> Any:
 def _data_bytes(data: Any) -> np.ndarray:
     """Zero-copy uint8 view of the message payload whatever container it comes in."""
     if isinstance(data, np.ndarray):
-        return data.reshape(-1).view(np.uint8) if data.dtype.itemsize == 1 else data.view(np.uint8)
+        # reshape(-1) first: a multi-dimensional or strided payload must become one flat buffer.
+        return np.ascontiguousarray(data).reshape(-1).view(np.uint8)
     if isinstance(data, (list, tuple)):
         return np.asarray(data, dtype=np.uint8)
     return np.frombuffer(memoryview(data).cast("B"), dtype=np.uint8)
@@ -100,7 +101,7 @@ def cloud_dtype(msg: Any) -> np.dtype:
     fields = list(_attr(msg, "fields"))
     point_step = int(_attr(msg, "point_step"))
     order = ">" if bool(_attr(msg, "is_bigendian")) else "<"
-    names, formats, offsets = [], [], []
+    names, formats, offsets, ends = [], [], [], []
     for f in fields:
         name, off = str(_attr(f, "name")), int(_attr(f, "offset"))
         dt, count = int(_attr(f, "datatype")), int(_attr(f, "count"))
@@ -118,13 +119,21 @@ def cloud_dtype(msg: Any) -> np.dtype:
         names.append(name)
         formats.append(base if count == 1 else (base, (count,)))
         offsets.append(off)
+        ends.append(end)
     if not names:
         raise PointCloudError("cloud has no fields")
+    # numpy accepts overlapping fields silently, which would read garbage coordinates.
+    by_offset = np.argsort(offsets, kind="stable")
+    for a, b in zip(by_offset[:-1], by_offset[1:], strict=True):
+        if ends[a] > offsets[b]:
+            raise PointCloudError(
+                f"fields overlap: '{names[a]}' (offset {offsets[a]}, ends at {ends[a]}) and "
+                f"'{names[b]}' (offset {offsets[b]})")
     try:
         return np.dtype({"names": names, "formats": formats, "offsets": offsets,
                          "itemsize": point_step})
-    except ValueError as e:  # overlapping fields
-        raise PointCloudError(f"fields overlap: {e}") from None
+    except ValueError as e:  # e.g. a corrupt point_step >= 2**31 ("won't fit into a C int")
+        raise PointCloudError(f"point_step {point_step} is not a usable point size: {e}") from None
 
 
 def cloud_to_structured(msg: Any, *, organized: bool = False) -> np.ndarray:
@@ -161,10 +170,12 @@ def cloud_to_structured(msg: Any, *, organized: bool = False) -> np.ndarray:
     if row_step == width * point_step:
         rows = buf[: n * point_step]
     else:
-        padded = np.zeros(height * row_step, dtype=np.uint8)
-        padded[: buf.size] = buf
-        rows = np.ascontiguousarray(padded.reshape(height, row_step)[:, : width * point_step])
-    arr = np.ascontiguousarray(rows).reshape(-1)[: n * point_step].view(dtype)
+        # Strided view over the rows, no padded copy: a corrupt (huge) row_step with a short
+        # last row must not allocate height * row_step bytes. Bounds: buf.size >= need above.
+        rows = np.lib.stride_tricks.as_strided(
+            buf, shape=(height, width * point_step), strides=(row_step * buf.strides[0],
+                                                              buf.strides[0]), writeable=False)
+    arr = np.ascontiguousarray(rows).reshape(-1).view(dtype)
     # Repack into a compact, native-endian array (drops padding, copies away from the message).
     native = np.dtype([(nm, dtype.fields[nm][0].newbyteorder("=")) for nm in dtype.names])
     out = np.empty(n, dtype=native)
@@ -260,8 +271,7 @@ def structured_to_cloud_fields(arr: np.ndarray, *, bigendian: bool = False,
         off = offsets[nm] if offsets and nm in offsets else pos
         specs.append(PointFieldSpec(nm, off, _NP_TO_DATATYPE[key], count))
         names.append(nm)
-        formats.append(np.dtype(order + key[0] + key[1:]) if count == 1
-                       else (np.dtype(order + key), shape))
+        formats.append(np.dtype(order + key) if count == 1 else (np.dtype(order + key), shape))
         offs.append(off)
         pos = max(pos, off + base.itemsize * count)
     step = pos if point_step is None else int(point_step)

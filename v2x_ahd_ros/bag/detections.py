@@ -22,6 +22,8 @@ __all__ = ["DetectionSet", "boxes_to_rosbags_msg", "detections_to_boxes", "fill_
 
 @dataclass
 class DetectionSet:
+    """Decoded Detection3DArray: one row / entry per detection, in the message's frame."""
+
     boxes: np.ndarray          # (K, 7) float64
     scores: np.ndarray         # (K,) float64
     classes: list[str]
@@ -119,10 +121,9 @@ def fill_detection_array(msg: Any, stamp_ns: int, frame_id: str, boxes: np.ndarr
     for i in range(len(b)):
         d = detection_cls()
         d.header.stamp.sec, d.header.stamp.nanosec, d.header.frame_id = sec, nsec, frame_id
-        for obj in (d.bbox.center,):
-            obj.position.x, obj.position.y, obj.position.z = map(float, b[i, :3])
-            (obj.orientation.x, obj.orientation.y,
-             obj.orientation.z, obj.orientation.w) = map(float, q[i])
+        c = d.bbox.center
+        c.position.x, c.position.y, c.position.z = map(float, b[i, :3])
+        c.orientation.x, c.orientation.y, c.orientation.z, c.orientation.w = map(float, q[i])
         d.bbox.size.x, d.bbox.size.y, d.bbox.size.z = map(float, b[i, 3:6])
         h = hypothesis_cls()
         h.hypothesis.class_id, h.hypothesis.score = cl[i], float(sc[i])

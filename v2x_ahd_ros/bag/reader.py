@@ -123,9 +123,20 @@ def _header_stamp(data: bytes | memoryview) -> int:
     """Stamp of the std_msgs/Header that starts the message, read from the CDR bytes directly."""
     if len(data) < 12:
         raise ValueError(f"{len(data)} bytes is too short for a header")
-    fmt = "<iI" if data[1] == 1 else ">iI"   # encapsulation 0x0001 = CDR LE, 0x0000 = CDR BE
-    sec, nsec = struct.unpack_from(fmt, data, 4)
+    # Encapsulation id: 0x0000 = CDR BE, 0x0001 = CDR LE (what rosbags decodes). Anything else
+    # (XCDR2, parameter lists, garbage) would give a bogus stamp and a frame of its own.
+    if data[0] != 0 or data[1] not in (0, 1):
+        raise ValueError(f"unsupported CDR encapsulation 0x{data[0]:02x}{data[1]:02x}")
+    sec, nsec = struct.unpack_from("<iI" if data[1] == 1 else ">iI", data, 4)
     return sec * 1_000_000_000 + nsec
+
+
+def _object_id(text: str) -> int:
+    """Integer object id of a detection, -1 when it is not one (e.g. '--5', '1.5', '')."""
+    try:
+        return int(text)
+    except ValueError:
+        return -1
 
 
 def _resolve_files(path: Path, stats: ReadStats) -> list[Path]:
@@ -188,6 +199,14 @@ class BagReader:
         self.strict = strict
         self.typestore = typestore if typestore is not None else get_typestore()
         self.reorder_window_ns = int(reorder_window_ns)
+        # Checked here: a bad value would otherwise raise on the first cloud, mid-iteration.
+        if isinstance(intensity_scale, str):
+            if intensity_scale != "auto":
+                raise ValueError(f"{self.path}: intensity_scale must be 'auto' or a positive "
+                                 f"number, got {intensity_scale!r}")
+        elif not float(intensity_scale) > 0:
+            raise ValueError(f"{self.path}: intensity_scale must be positive, got "
+                             f"{intensity_scale}")
         self.intensity_scale = intensity_scale
         self.stats = ReadStats()
         self.files = _resolve_files(self.path, self.stats)
@@ -489,8 +508,8 @@ class BagReader:
         for s in sorted(pending):
             yield pending.pop(s)
 
-    def _decode_frame(self, p: _Pending) -> SceneFrame | None:
-        clouds: dict[str, np.ndarray] = {}
+    def _poses(self, p: _Pending) -> dict[str, np.ndarray]:
+        """Decoded, finite T_map_sensor per agent; bad ones are reported (their sweep is lost)."""
         poses: dict[str, np.ndarray] = {}
         for agent, m in p.poses.items():
             try:
@@ -501,6 +520,11 @@ class BagReader:
             except Exception as e:  # noqa: BLE001
                 self._problem("bad_pose", f"{m.file}: topic {m.topic} stamp {p.stamp}: bad pose "
                               f"({e}); the sweep is skipped", key=m.topic)
+        return poses
+
+    def _decode_frame(self, p: _Pending) -> SceneFrame | None:
+        clouds: dict[str, np.ndarray] = {}
+        poses = self._poses(p)
         for agent, m in p.clouds.items():
             if agent not in poses:
                 if agent not in p.poses:
@@ -536,8 +560,7 @@ class BagReader:
             try:
                 ds = detections_to_boxes(self.decode(p.gt))
                 boxes, classes = ds.boxes, ds.classes
-                ids = np.array([int(i) if i.lstrip("-").isdigit() else -1 for i in ds.ids],
-                               dtype=np.int64)
+                ids = np.array([_object_id(i) for i in ds.ids], dtype=np.int64)
                 if (ids < 0).any():
                     self._problem("bad_gt_id", f"{p.gt.file}: {GT_TOPIC} stamp {p.stamp}: "
                                   f"{int((ids < 0).sum())} non-integer object ids set to -1",
@@ -581,13 +604,8 @@ class BagReader:
         topics = set(self._by_topic) | {GT_TOPIC}
         out = []
         for p in self._collect(self.messages(topics)):
-            poses = {}
-            for agent, m in p.poses.items():
-                try:
-                    poses[agent] = pose_to_matrix(self.decode(m).pose)
-                except Exception as e:  # noqa: BLE001
-                    self._problem("bad_pose", f"{m.file}: topic {m.topic} stamp {p.stamp}: bad "
-                                  f"pose ({e})", key=m.topic)
+            # Same pose checks as frames(): an indexed sweep must be readable by frame_at().
+            poses = self._poses(p)
             sweeps = frozenset(a for a in p.clouds if a in poses)
             if sweeps:
                 out.append(FrameInfo(p.stamp, (p.log_lo, p.log_hi), sweeps, poses))

@@ -9,6 +9,7 @@ chunk by chunk; nothing of the bag is kept in memory.
 from __future__ import annotations
 
 import logging
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
@@ -88,13 +89,23 @@ class ScenarioWriter:
             w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         w.open()
         self._writer = w
-        self._conn(AGENTS_TOPIC, AGENTS_TYPE)
-        for a in self.agents.values():
-            self._conn(a.points_topic, CLOUD_TYPE)
-            self._conn(a.pose_topic, POSE_TYPE)
-        if self.write_tf:
-            self._conn(TF_TOPIC, TF_TYPE)
-        self._conn(GT_TOPIC, DETECTIONS_TYPE)
+        try:
+            self._conn(AGENTS_TOPIC, AGENTS_TYPE)
+            for a in self.agents.values():
+                self._conn(a.points_topic, CLOUD_TYPE)
+                self._conn(a.pose_topic, POSE_TYPE)
+            if self.write_tf:
+                self._conn(TF_TOPIC, TF_TYPE)
+            self._conn(GT_TOPIC, DETECTIONS_TYPE)
+        except BaseException:
+            # __exit__ never runs when __enter__ raises: close the file here instead of leaking
+            # it, and remove the empty bag this call created so a rerun is not refused.
+            self._agents_pending = False
+            self._writer = None
+            self._conns = {}
+            w.close()
+            shutil.rmtree(self.path, ignore_errors=True)
+            raise
         return self
 
     def close(self) -> None:
@@ -131,7 +142,13 @@ class ScenarioWriter:
             raise BagWriteError(f"{self.path}: topic {topic} has type {c.msgtype}, not {msgtype}")
         return c
 
+    def _require_open(self, topic: str) -> None:
+        if self._writer is None:
+            raise BagWriteError(f"{self.path}: topic {topic}: writer is not open (use it as a "
+                                "context manager or call open())")
+
     def _put(self, topic: str, msgtype: str, stamp_ns: int, msg: Any) -> None:
+        self._require_open(topic)
         if self._agents_pending and topic != AGENTS_TOPIC:
             self.write_agents(stamp_ns)
         data = self.typestore.serialize_cdr(msg, msgtype)
@@ -177,6 +194,10 @@ class ScenarioWriter:
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise BagWriteError(f"{self.path}: {a.name} @ {stamp_ns}: T_map_sensor must be a "
                                 f"finite 4x4, got shape {T.shape}")
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] < 4:
+            raise ValueError(f"{self.path}: {a.points_topic} @ {stamp_ns}: points must be (N, 4) "
+                             f"x, y, z, intensity, got shape {pts.shape}")
         t = self.typestore.types
         if self.quant_step is not None:
             points = np.array(points, dtype=np.float32, copy=True)
@@ -209,8 +230,11 @@ class ScenarioWriter:
     def write_ground_truth(self, stamp_ns: int, boxes: np.ndarray, ids: Sequence[Any],
                            classes: Sequence[str]) -> None:
         """All GT objects of a frame in ``map`` (id = stable object id, score 1)."""
-        msg = boxes_to_rosbags_msg(self.typestore, stamp_ns, MAP_FRAME, boxes,
-                                   scores=np.ones(len(ids)), classes=classes, ids=ids)
+        try:
+            msg = boxes_to_rosbags_msg(self.typestore, stamp_ns, MAP_FRAME, boxes,
+                                       scores=np.ones(len(ids)), classes=classes, ids=ids)
+        except ValueError as e:
+            raise ValueError(f"{self.path}: {GT_TOPIC} @ {stamp_ns}: {e}") from e
         self._put(GT_TOPIC, DETECTIONS_TYPE, stamp_ns, msg)
 
     def write_detections(self, ego: str, stamp_ns: int, boxes: np.ndarray, scores: Any,
@@ -218,13 +242,18 @@ class ScenarioWriter:
                          frame_id: str | None = None) -> None:
         """Detections of ``ego`` on ``/<ego>/detections`` (ego sensor frame by default)."""
         a = self._agent(ego)
-        msg = boxes_to_rosbags_msg(self.typestore, stamp_ns, frame_id or a.frame_id, boxes,
-                                   scores=scores, classes=classes, ids=ids)
-        self._put(detections_topic(a.name), DETECTIONS_TYPE, stamp_ns, msg)
+        topic = detections_topic(a.name)
+        try:
+            msg = boxes_to_rosbags_msg(self.typestore, stamp_ns, frame_id or a.frame_id, boxes,
+                                       scores=scores, classes=classes, ids=ids)
+        except ValueError as e:
+            raise ValueError(f"{self.path}: {topic} @ {stamp_ns}: {e}") from e
+        self._put(topic, DETECTIONS_TYPE, stamp_ns, msg)
 
     def write_raw(self, topic: str, msgtype: str, stamp_ns: int, cdr_bytes: bytes | memoryview,
                   msgdef: str | None = None, rihs01: str | None = None) -> None:
         """Already serialized CDR (e.g. from an rclpy raw subscription) at log time ``stamp_ns``."""
+        self._require_open(topic)
         if self._agents_pending and topic != AGENTS_TOPIC:
             self.write_agents(stamp_ns)
         self._writer.write(self._conn(topic, msgtype, msgdef, rihs01), int(stamp_ns),

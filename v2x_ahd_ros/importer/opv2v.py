@@ -94,6 +94,12 @@ _PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("U", 1): "<u1", ("U", 2): "<u2"
               ("U", 4): "<u4", ("I", 1): "<i1", ("I", 2): "<i2", ("I", 4): "<i4"}
 
 
+def _first(arr: np.ndarray, name: str) -> np.ndarray:
+    """A field's values; for COUNT > 1 its first element (as for PointCloud2 fields)."""
+    col = arr[name]
+    return col[:, 0] if col.ndim > 1 else col
+
+
 def read_pcd(path: Path) -> np.ndarray:
     """Read an ASCII or binary .pcd with x y z and intensity (packed in ``rgb`` or a field).
 
@@ -135,6 +141,8 @@ def read_pcd(path: Path) -> np.ndarray:
         raise PcdError(f"{path}: malformed header ({e})") from e
     if not (len(names) == len(sizes) == len(types) == len(counts)):
         raise PcdError(f"{path}: FIELDS/SIZE/TYPE/COUNT lengths differ")
+    if n < 0 or min(counts, default=1) < 1:
+        raise PcdError(f"{path}: malformed header (POINTS {n}, COUNT {counts})")
     try:
         dt = np.dtype([(nm, _PCD_TYPES[(t.upper(), s)], (c,)) if c > 1 else
                        (nm, _PCD_TYPES[(t.upper(), s)])
@@ -159,9 +167,7 @@ def read_pcd(path: Path) -> np.ndarray:
             else:
                 arr[nm] = vals[:, col].astype(tgt.dtype)
             col += c
-        if "rgb" in names and arr["rgb"].dtype.kind == "f":
-            # Re-cast the parsed decimal to float32 so its bit pattern is the packed colour.
-            arr["rgb"] = vals[:, names.index("rgb")].astype(np.float32)
+        # A float rgb's parsed decimal, cast to float32 above, carries the packed colour bits.
     elif kind == "binary":
         need = n * dt.itemsize
         if len(raw) - pos < need:
@@ -170,13 +176,14 @@ def read_pcd(path: Path) -> np.ndarray:
     else:
         raise PcdError(f"{path}: DATA {kind} not supported (ascii or binary)")
     out = np.empty((n, 4), dtype=np.float32)
-    out[:, 0], out[:, 1], out[:, 2] = arr["x"], arr["y"], arr["z"]
+    out[:, 0], out[:, 1], out[:, 2] = (_first(arr, c) for c in "xyz")
     if "intensity" in names:
-        i = arr["intensity"].astype(np.float32)
+        i = _first(arr, "intensity").astype(np.float32)
         out[:, 3] = i / 255.0 if i.size and np.nanmax(i) > 1.0 else i
     elif "rgb" in names:
-        bits = np.ascontiguousarray(arr["rgb"]).view(np.uint32) if arr["rgb"].dtype.kind == "f" \
-            else arr["rgb"].astype(np.uint32)
+        rgb = _first(arr, "rgb")
+        bits = np.ascontiguousarray(rgb).view(np.uint32) if rgb.dtype.kind == "f" \
+            else rgb.astype(np.uint32)
         out[:, 3] = ((bits >> 16) & 0xFF).astype(np.float32) / 255.0
     else:
         out[:, 3] = 0.0

@@ -11,7 +11,6 @@ import argparse
 import shutil
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -136,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
                     if out.exists() and not a.force and (out / "metadata.yaml").exists():
                         print(f"{name}: exists, kept (use --force to regenerate)")
                         continue
-                    run_one(name, replace(cfg), out, force=True)
+                    run_one(name, cfg, out, force=True)
                     n += 1
             print(f"benchmark: {n} scenarios written in {time.perf_counter() - t0:.0f} s "
                   f"-> {a.out}")
