@@ -15,11 +15,17 @@ import pytest
 import torch
 from test_model_detector import random_sample
 
-from v2x_ahd_ros.config import GridSpec, TrainConfig
+from v2x_ahd_ros.config import GridSpec, TrainConfig, load_config
 from v2x_ahd_ros.model.checkpoint import load_checkpoint
 from v2x_ahd_ros.train.augment import Augmenter, similarity
 from v2x_ahd_ros.train.cli import main as train_main
-from v2x_ahd_ros.train.trainer import CountingCollate, SkipCounter, expand_bags
+from v2x_ahd_ros.train.trainer import (
+    CountingCollate,
+    EpochSampler,
+    SkipCounter,
+    Trainer,
+    expand_bags,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 GRID = GridSpec(x_range=(-12.8, 12.8), y_range=(-6.4, 6.4), voxel=(0.4, 0.4))
@@ -114,21 +120,98 @@ def test_trainer_end_to_end_checkpoint_resume(tmp_path, capsys):
             "--out", str(out), "--epochs", "3", "--no-progress", "--device", "cpu"]
     assert train_main(args + ["--max-iters", "2"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["iterations"] == 2 and summary["epochs_done"] == 1
+    # 15 samples = 8 batches per epoch: 2 iterations are a partial epoch, not a done one.
+    assert summary["iterations"] == 2 and summary["epochs_done"] == 0
+    assert summary["epoch_samples_done"] == 4
     assert summary["skipped"]["unreadable_samples"] == 0 and summary["skipped"]["samples_seen"] == 4
     assert set(summary["last_val"]) == {"per_frame", "global_sort"}
     model, cfg, info = load_checkpoint(out / "last.pt")
     assert cfg.name == "tiny" and info["train_state"]["iteration"] == 2
+    assert info["train_state"]["epoch"] == 0 and info["train_state"]["epoch_samples_done"] == 4
+    assert info["metrics"]["last_epoch"]["complete"] is False
     assert "history" in info["metrics"] and info["metrics"]["skipped"]["nonfinite_steps"] == 0
     assert (out / "best.pt").is_file()
     assert any((out / "tb").iterdir())                                # TensorBoard events
     w_before = next(model.head.parameters()).clone()
-    # Resume continues the iteration count and changes the weights.
+    # Resume continues the iteration count *inside* the interrupted epoch and changes the weights.
     assert train_main(args + ["--max-iters", "3", "--resume"]) == 0
     m2, _, info2 = load_checkpoint(out / "last.pt")
-    assert info2["train_state"]["iteration"] == 3 and info2["train_state"]["epoch"] == 2
+    assert info2["train_state"]["iteration"] == 3 and info2["train_state"]["epoch"] == 0
+    assert info2["train_state"]["epoch_samples_done"] == 6
+    assert info2["train_state"]["skips"]["samples_seen"] == 6
     assert not torch.equal(w_before, next(m2.head.parameters()))
     assert info2["model_id"] != info["model_id"]
+    capsys.readouterr()
+
+
+def test_epoch_sampler_keeps_the_seeded_order_and_resumes_part_way():
+    s = EpochSampler(15, seed=3)
+    s.set_epoch(2)
+    full = list(s)
+    # The order the trainer used before (RandomSampler, generator seeded seed * 1000 + epoch).
+    ref = torch.utils.data.RandomSampler(range(15), generator=torch.Generator().manual_seed(3002))
+    assert full == list(ref) and sorted(full) == list(range(15))
+    s.set_epoch(2, start=6)
+    assert list(s) == full[6:] and len(s) == 9
+    s.set_epoch(3)
+    assert list(s) != full
+
+
+def test_loader_workers_draw_each_epochs_augmentation(tmp_path):
+    """A DataLoader worker holds its own copy of the Augmenter: the trainer's set_epoch must
+    reach it (persistent workers froze every epoch at epoch 0's augmentation)."""
+    cfg = load_config(tiny_yaml(tmp_path), {"train.num_workers": 1, "train.batch_size": 8})
+    assert cfg.train.augment_rotation_deg > 0
+    tr = Trainer(cfg, [TRAIN_BAG], None, tmp_path / "o", device="cpu", progress=False)
+
+    def gt_per_sample() -> dict:
+        tr.begin_epoch()
+        out = {}
+        for kind, _, batch in tr.loader:
+            assert kind == "ok"
+            for i in range(batch.batch_size):
+                out[(batch.stamp_ns[i], batch.ego[i])] = batch.gt_boxes[i]
+        return out
+
+    e0 = gt_per_sample()
+    tr.epoch = 1
+    e1 = gt_per_sample()
+    assert e0.keys() == e1.keys() and len(e0) == 15
+    with_gt = [k for k in e0 if len(e0[k])]
+    assert with_gt
+    assert all(e0[k].shape != e1[k].shape or not torch.allclose(e0[k], e1[k]) for k in with_gt)
+
+
+def test_validation_selects_gt_as_the_evaluator_does():
+    """validate() reports the AP ``v2x-ahd-eval`` would: GT de-duplicated by id and kept only
+    with all 8 corners inside the peers' range (it used to count every GT box as given)."""
+    from test_model_detector import tiny_config
+
+    from v2x_ahd_ros.model.detector import V2XAHD
+    from v2x_ahd_ros.train.trainer import validate
+
+    s = random_sample(np.random.default_rng(4), 2, (10.0, 5.0))
+    s.gt_boxes = np.array([[2.0, 1.0, -1.0, 4.0, 1.8, 1.5, 0.2],     # kept
+                           [2.0, 1.0, -1.0, 4.0, 1.8, 1.5, 0.2],     # same id: a duplicate
+                           [-4.0, 2.0, 0.6, 4.0, 1.8, 1.5, 0.0]])    # top above z = 1
+    s.gt_ids = np.array([7, 7, 8])
+    torch.manual_seed(0)
+    out = validate(V2XAHD(tiny_config()), [s, s])
+    assert out["counts"]["gt"] == 2 and out["counts"]["frames"] == 2
+
+
+def test_compact_config_trains_from_the_sample_bag(tmp_path, capsys):
+    """The shipped config itself (not a shrunk copy) takes real steps on the sample bag."""
+    out = tmp_path / "compact"
+    assert train_main(["--config", str(ROOT / "config/compact.yaml"), "--data", str(TRAIN_BAG),
+                       "--out", str(out), "--max-iters", "2", "--no-progress", "--device", "cpu",
+                       "--set", "train.num_workers=0"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["iterations"] == 2 and summary["skipped"]["unreadable_samples"] == 0
+    _, cfg, info = load_checkpoint(out / "last.pt")
+    assert cfg.name == "compact" and info["metrics"]["skipped"]["nonfinite_steps"] == 0
+    train = info["metrics"]["last_epoch"]["train"]
+    assert train["det"] > 0 and train["kd"] > 0 and all(map(math.isfinite, train.values()))
     capsys.readouterr()
 
 

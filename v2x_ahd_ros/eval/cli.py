@@ -17,6 +17,7 @@ peers' post-processing range filter). Outputs: a table on stdout (both AP varian
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import sys
@@ -158,9 +159,9 @@ def checkpoint_frames(checkpoint: str | Path, bags: Sequence[str | Path],
     model, cfg, _ = load_checkpoint(checkpoint, map_location=device)
     samples = iter_samples([str(b) for b in bags], cfg.grid, cfg.data.comm_range, egos,
                            cfg.data.max_agents)
-    for i, (sample, det) in enumerate(predict_samples(model, samples, fusion_mode, device)):
-        if max_frames is not None and i >= max_frames:
-            break
+    # Cut the samples, not the detections: no model run for a sample that is not scored.
+    samples = itertools.islice(samples, max_frames)
+    for sample, det in predict_samples(model, samples, fusion_mode, device):
         yield make_frame(det.boxes.detach().cpu().double().numpy(),
                          det.scores.detach().cpu().numpy(), sample.gt_boxes, sample.gt_ids,
                          eval_range, f"{sample.scenario}:{sample.ego}@{sample.stamp_ns}")

@@ -175,7 +175,8 @@ def _match_chunk(
     pvalid = np.arange(n_max)[None, :] < n_cnt[:, None]
     gvalid = np.arange(k_max)[None, :] < k_cnt[:, None]
 
-    def padded(boxes: Sequence[np.ndarray], valid: np.ndarray, m: int):
+    def padded(boxes: Sequence[np.ndarray], valid: np.ndarray, m: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         c, a, z = box_geometry(np.concatenate(boxes), precision)
         cc = np.zeros((f, m, 4, 2))
         aa = np.zeros((f, m))

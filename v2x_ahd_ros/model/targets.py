@@ -88,7 +88,7 @@ def direction_bin(yaw: Tensor, dir_offset: float) -> Tensor:
 
 
 def apply_direction(yaw: Tensor, dir_label: Tensor, dir_offset: float) -> Tensor:
-    """Fold a regressed yaw into the half turn that ``dir_label`` selects; result in (-pi, pi]."""
+    """Fold a regressed yaw into the half turn that ``dir_label`` selects; result in [-pi, pi)."""
     rot = limit_period(yaw - dir_offset, 0.0, math.pi)
     out = rot + dir_offset + math.pi * dir_label.to(yaw.dtype)
     return limit_period(out, 0.5, 2 * math.pi)

@@ -77,7 +77,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     result = trainer.run()
     if trainer.is_main:
+        # epochs_done counts complete epochs; a cut-short one shows as epoch_samples_done > 0.
         summary = {"out": str(result.out_dir), "epochs_done": result.epochs_done,
+                   "epoch_samples_done": trainer.epoch_samples_done,
                    "iterations": result.iterations, "wall_time_s": round(result.wall_time_s, 1),
                    "skipped": trainer.skips.as_dict(),
                    "last_val": result.metrics.get("last_epoch", {}).get("val", {}).get("ap")}

@@ -5,18 +5,24 @@ group is initialized from the environment, the sampler becomes a DistributedSamp
 is wrapped in DDP; only rank 0 writes logs, checkpoints and validates. Mixed precision (fp16
 autocast + GradScaler) is used on CUDA only. Nothing is dropped silently: unreadable samples,
 empty batches and steps with a non-finite loss are counted, logged and stored in the metrics.
+
+An epoch cut short (``max_iters``, time budget) is not counted as done: the checkpoint records
+how far into the epoch's sample order the run got (``train_state["epoch_samples_done"]``) and a
+resumed run trains on the rest of that epoch, so no sample of it is skipped and the learning-rate
+schedule only advances on complete epochs.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import math
 import os
 import random
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DataLoader, DistributedSampler, RandomSampler, Subset
+from torch.utils.data import DataLoader, DistributedSampler, Sampler, Subset
 
 from ..config import Config
 from ..model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
@@ -63,6 +69,44 @@ class CountingCollate:
         if not good:
             return ("skip", missing)
         return ("ok", missing, collate(good))
+
+
+class EpochSampler(Sampler[int]):
+    """Random order that is a function of (seed, epoch) alone, started ``start`` positions in.
+
+    The same permutation as ``RandomSampler`` with a generator seeded ``seed * 1000 + epoch``
+    (the order used before resuming mid-epoch was supported). ``start`` > 0 continues an
+    interrupted epoch without loading the samples it already trained on.
+    """
+
+    def __init__(self, n: int, seed: int) -> None:
+        self.n, self.seed, self.epoch, self.start = n, seed, 0, 0
+
+    def set_epoch(self, epoch: int, start: int = 0) -> None:
+        self.epoch, self.start = epoch, start
+
+    def __len__(self) -> int:
+        return max(0, self.n - self.start)
+
+    def __iter__(self) -> Iterator[int]:
+        g = torch.Generator().manual_seed(self.seed * 1000 + self.epoch)
+        return iter(torch.randperm(self.n, generator=g)[self.start:].tolist())
+
+
+class ResumableDistributedSampler(DistributedSampler):
+    """DistributedSampler whose epoch can start ``start`` positions into this rank's order."""
+
+    start = 0
+
+    def set_epoch(self, epoch: int, start: int = 0) -> None:
+        super().set_epoch(epoch)
+        self.start = start
+
+    def __len__(self) -> int:
+        return max(0, self.num_samples - self.start)
+
+    def __iter__(self) -> Iterator[Any]:
+        return itertools.islice(super().__iter__(), self.start, None)
 
 
 @dataclass
@@ -137,9 +181,18 @@ def evenly_spaced(n: int, k: int) -> list[int]:
 
 @torch.no_grad()
 def validate(model: V2XAHD, dataset: Any, batch_size: int = 1, mode: str = "intermediate",
-             progress: bool = False) -> dict[str, Any]:
-    """AP of ``mode`` detections on ``dataset`` with the evaluator (both sort modes)."""
-    from ..eval.evaluator import FrameResult, evaluate
+             progress: bool = False,
+             eval_range: Sequence[float] | None = None) -> dict[str, Any]:
+    """AP of ``mode`` detections on ``dataset`` with the evaluator (both sort modes).
+
+    Frames go through ``eval.cli.make_frame`` (GT de-duplicated by id and kept with all 8
+    corners inside ``eval_range``, default the peers' range; predictions with a BEV corner
+    outside it dropped), so the validation AP is the number ``v2x-ahd-eval`` reports.
+    """
+    from ..eval.cli import make_frame
+    from ..eval.evaluator import PEERS_GT_RANGE, evaluate
+
+    rng = PEERS_GT_RANGE if eval_range is None else tuple(eval_range)
 
     was_training = model.training
     model.eval()
@@ -160,9 +213,10 @@ def validate(model: V2XAHD, dataset: Any, batch_size: int = 1, mode: str = "inte
         counter.unreadable_samples += missing
         dets = detect_batch(model, batch, mode)
         for b, d in enumerate(dets):
-            frames.append(FrameResult(d.boxes.cpu().numpy(), d.scores.cpu().numpy(),
-                                      batch.gt_boxes[b].cpu().numpy(),
-                                      name=f"{batch.scenario[b]}@{batch.stamp_ns[b]}/{batch.ego[b]}"))
+            frames.append(make_frame(d.boxes.cpu().double().numpy(), d.scores.cpu().numpy(),
+                                     batch.gt_boxes[b].cpu().numpy(),
+                                     batch.gt_ids[b].cpu().numpy(), rng,
+                                     f"{batch.scenario[b]}:{batch.ego[b]}@{batch.stamp_ns[b]}"))
     report = evaluate(frames)
     model.train(was_training)
     out = report.to_dict(curves=False)
@@ -207,14 +261,18 @@ class Trainer:
                                                                   tc.val_max_samples))
         self.skips = SkipCounter()
         if self.world > 1:
-            self.sampler: Any = DistributedSampler(self.train_set, num_replicas=self.world,
-                                                   rank=self.rank, shuffle=True, seed=tc.seed)
+            self.sampler: EpochSampler | ResumableDistributedSampler = ResumableDistributedSampler(
+                self.train_set, num_replicas=self.world, rank=self.rank, shuffle=True,
+                seed=tc.seed)
+            self.epoch_len = self.sampler.num_samples      # positions per epoch on this rank
         else:
-            self._gen = torch.Generator().manual_seed(tc.seed)
-            self.sampler = RandomSampler(self.train_set, generator=self._gen)
+            self.sampler = EpochSampler(len(self.train_set), tc.seed)
+            self.epoch_len = len(self.train_set)
+        # Not persistent: a worker holds a copy of the dataset and its Augmenter, made when the
+        # worker starts, so persistent workers would keep drawing epoch 0's augmentation forever.
         self.loader = DataLoader(self.train_set, batch_size=tc.batch_size, sampler=self.sampler,
                                  num_workers=tc.num_workers, collate_fn=CountingCollate(self.skips),
-                                 drop_last=False, persistent_workers=tc.num_workers > 0)
+                                 drop_last=False)
 
         model = V2XAHD(self.cfg).to(self.device)
         if tc.teacher_mode == "frozen":
@@ -231,7 +289,8 @@ class Trainer:
                                                      gamma=tc.lr_gamma)
         self.use_amp = tc.amp and self.device.type == "cuda"
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
-        self.epoch = 0
+        self.epoch = 0                 # complete epochs
+        self.epoch_samples_done = 0    # positions of the current epoch's order already trained
         self.iteration = 0
         self.best_ap = -1.0
         self.history: list[dict[str, Any]] = []
@@ -275,6 +334,12 @@ class Trainer:
         if state.get("scaler"):
             self.scaler.load_state_dict(state["scaler"])
         self.epoch = int(state["epoch"])
+        # Absent in checkpoints written before partial epochs were tracked: start a new epoch.
+        self.epoch_samples_done = int(state.get("epoch_samples_done", 0))
+        if not 0 <= self.epoch_samples_done < self.epoch_len:
+            raise ValueError(
+                f"--resume {path}: train_state epoch_samples_done={self.epoch_samples_done} "
+                f"does not fit an epoch of {self.epoch_len} samples (different data?)")
         self.iteration = int(state["iteration"])
         self.best_ap = float(state.get("best_ap", -1.0))
         self.wall_before = float(state.get("wall_time_s", 0.0))
@@ -287,7 +352,8 @@ class Trainer:
     def _train_state(self, wall: float) -> dict[str, Any]:
         return {"optimizer": self.optim.state_dict(), "scheduler": self.sched.state_dict(),
                 "scaler": self.scaler.state_dict() if self.use_amp else None,
-                "epoch": self.epoch, "iteration": self.iteration, "best_ap": self.best_ap,
+                "epoch": self.epoch, "epoch_samples_done": self.epoch_samples_done,
+                "iteration": self.iteration, "best_ap": self.best_ap,
                 "wall_time_s": wall, "skips": self.skips.as_dict(),
                 "torch_rng": torch.get_rng_state()}
 
@@ -340,12 +406,23 @@ class Trainer:
         return (self.time_budget_s is not None
                 and time.perf_counter() - self._t0 >= self.time_budget_s)
 
+    def begin_epoch(self) -> None:
+        """Set the sample order and augmentation of ``self.epoch``, resuming part-way if needed.
+
+        The order is a function of (seed, epoch), so a resumed run continues with the order the
+        uninterrupted run would have had.
+        """
+        self.sampler.set_epoch(self.epoch, self.epoch_samples_done)
+        self.augmenter.set_epoch(self.epoch)
+
     def run(self) -> TrainResult:
         from tqdm import tqdm
 
         start = self._t0 = time.perf_counter()
-        n_batches = len(self.loader)
-        planned = (self.epochs - self.epoch) * n_batches
+        bs = self.cfg.train.batch_size
+        n_batches = math.ceil(self.epoch_len / bs)
+        planned = ((self.epochs - self.epoch) * n_batches
+                   - math.ceil(self.epoch_samples_done / bs))
         if self.max_iters is not None:
             planned = min(planned, max(0, self.max_iters - self.iteration))
         if self.is_main:
@@ -357,13 +434,7 @@ class Trainer:
         metrics: dict[str, Any] = {}
         self.model.train()
         while self.epoch < self.epochs and not self._done():
-            # The sample order is a function of (seed, epoch), so a resumed run continues with
-            # the order the uninterrupted run would have had.
-            if isinstance(self.sampler, DistributedSampler):
-                self.sampler.set_epoch(self.epoch)
-            else:
-                self._gen.manual_seed(self.cfg.train.seed * 1000 + self.epoch)
-            self.augmenter.set_epoch(self.epoch)
+            self.begin_epoch()
             sums: dict[str, float] = {}
             steps = 0
             t_last = time.perf_counter()
@@ -371,10 +442,12 @@ class Trainer:
                 if item[0] == "skip":
                     self.skips.unreadable_samples += item[1]
                     self.skips.empty_batches += 1
+                    self.epoch_samples_done += item[1]
                     continue
                 _, missing, batch = item
                 self.skips.unreadable_samples += missing
                 self.skips.samples_seen += batch.batch_size
+                self.epoch_samples_done += missing + batch.batch_size
                 vals = self._step(batch)
                 self.iteration += 1
                 now = time.perf_counter()
@@ -391,15 +464,20 @@ class Trainer:
                 bar.update(1)
                 if self._done():
                     break
-            self.epoch += 1
-            self.sched.step()
+            complete = self.epoch_samples_done >= self.epoch_len
+            if complete:
+                self.epoch += 1
+                self.epoch_samples_done = 0
+                self.sched.step()
             wall = self.wall_before + time.perf_counter() - start
-            epoch_stats = {"epoch": self.epoch, "iteration": self.iteration,
+            # "epoch" is 1-based: the epoch these steps belong to, finished or not.
+            epoch_stats = {"epoch": self.epoch if complete else self.epoch + 1,
+                           "complete": complete, "iteration": self.iteration,
                            "wall_time_s": round(wall, 1),
                            "train": {k: v / max(steps, 1) for k, v in sums.items()}}
             last = self.epoch >= self.epochs or self._done()
             if self.is_main and self.val_set is not None and (
-                    last or self.epoch % self.cfg.train.val_every == 0):
+                    last or (complete and self.epoch % self.cfg.train.val_every == 0)):
                 val = validate(unwrap(self.model), self.val_set, mode=self.val_mode,
                                progress=self.progress)
                 epoch_stats["val"] = val
@@ -416,8 +494,11 @@ class Trainer:
             if self.is_main:
                 metrics = self._metrics(epoch_stats, wall)
                 self._checkpoint("last.pt", metrics, wall)
-                log.info("epoch %d/%d done: iteration %d, %.0f s, loss %.4f%s; skipped %s",
-                         self.epoch, self.epochs, self.iteration, wall,
+                log.info("epoch %d/%d %s: iteration %d, %.0f s, loss %.4f%s; skipped %s",
+                         epoch_stats["epoch"], self.epochs,
+                         "done" if complete else
+                         f"stopped after {self.epoch_samples_done}/{self.epoch_len} samples",
+                         self.iteration, wall,
                          epoch_stats["train"].get("total", math.nan),
                          self._val_text(epoch_stats), self.skips.as_dict())
             if self.world > 1:
