@@ -63,6 +63,15 @@ def test_wire_roundtrip_matches_torch_half():
     np.testing.assert_array_equal(wire_roundtrip(t), torch.from_numpy(t).half().float().numpy())
 
 
+def test_wire_dtype_codes_as_numpy_integers():
+    # A code read back from a message array is a numpy scalar; it used to be "unknown".
+    t = _tensor(np.random.default_rng(3))
+    np.testing.assert_array_equal(wire_roundtrip(t, np.uint8(DTYPE_FLOAT32)), t)
+    assert _spec(dtype=np.int64(DTYPE_FLOAT32)).dtype == DTYPE_FLOAT32
+    with pytest.raises(FeatureError, match="unknown wire dtype"):
+        wire_roundtrip(t, np.int64(7))
+
+
 def test_float32_wire_is_lossless():
     t = _tensor(np.random.default_rng(2))
     spec = _spec(dtype="float32")
@@ -102,6 +111,9 @@ def test_message_fill_and_read_back():
     (lambda f: f.update(dtype=9), "dtype", "dtype"),
     (lambda f: f["grid"].update(cell_x=0.2), "grid", "cell_x"),
     (lambda f: f["grid"].update(stride=2), "grid", "stride"),
+    # NaN compares False with everything: it must not slip through the tolerance test.
+    (lambda f: f["grid"].update(x_min=float("nan")), "grid", "x_min"),
+    (lambda f: f["grid"].update(ref_sensor_height=float("nan")), "grid", "ref_sensor_height"),
     (lambda f: f.update(model_id="other"), "model_id", "other"),
     (lambda f: f.update(payload=f["payload"][:-10]), "truncated", "bytes"),
     (lambda f: f.update(payload=f["payload"] + b"\0\0"), "payload_size", "bytes"),

@@ -155,6 +155,27 @@ def test_launcher_reports_a_dying_node(stub_env: dict[str, str]) -> None:
     assert codes["ok"] == 0
 
 
+class _Unstartable(NodeSpec):
+    """A spec whose executable does not exist: Popen raises for it."""
+
+    def command(self, python: str = sys.executable) -> list[str]:
+        return ["/nonexistent/v2x_ahd_python", "-m", self.module]
+
+
+def test_launcher_stops_started_children_when_a_later_one_cannot_start(
+        stub_env: dict[str, str]) -> None:
+    log = _Lines()
+    bad = _Unstartable(label="bad", module="stub_node", namespace="/x", node_name="stub_node")
+    launcher = Launcher([_stub("first", "/f"), bad], domain_id=_domain(4), env=stub_env, log=log)
+    with pytest.raises(FileNotFoundError):
+        with launcher:                  # __enter__ raises, so __exit__ never runs
+            pass
+    first = launcher.children["first"].proc
+    # Before the fix the first node kept running until this (test) process ended.
+    # (Its exit code depends on whether SIGINT came before rclpy installed its handler.)
+    assert first.poll() is not None, "the first child was left running: " + log.text()
+
+
 # -- the CLI with the real nodes ------------------------------------------------------------------
 
 @pytest.fixture(scope="module")

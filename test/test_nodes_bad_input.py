@@ -161,6 +161,7 @@ def test_encoder_survives_bad_clouds_and_poses(rig):
     assert int(v.get("count/nonfinite_points", 0)) >= 2
     log = rig.enc.log()
     assert "malformed_cloud" in log and "truncated data" in log
+    assert "ns on /cav_1/lidar/points:" in log          # the real topic, not a placeholder
     assert "subsampled deterministically" in log
     good(t0 + 600 * MS)                                       # still working
     p.spin_until(lambda: rig.feat[-1].header.stamp.nanosec == 600 * MS, 30, "good feature",

@@ -369,3 +369,107 @@ def test_ego_alone_in_the_agents_list_fires_at_once(runner, scene, feats):
     fus = FusionCore(FusionParams(ego_id="cav_0", agents=("cav_0",), wait_s=5.0), runner, diag)
     (o,) = fus.on_feature(feats["cav_0"], T0)          # nobody else expected: no waiting
     assert o.agents == ["cav_0"]
+
+
+# -- review fixes: each of these failed before the fix ---------------------------------------
+def test_mirrored_or_projective_pose_is_not_rigid(runner, scene):
+    frame, infos = scene
+    diag, msgs = _diag()
+    enc = EncoderCore(EncoderParams(agent_id="cav_1", mode="early"), None, diag)
+    mirror = frame.poses["cav_1"] @ np.diag([1.0, -1.0, 1.0, 1.0])   # orthonormal, det -1
+    skewed = frame.poses["cav_1"].copy()
+    skewed[3, 0] = 0.5                                                # not an SE(3) matrix
+    assert enc.on_pose(T0, mirror, T0) == [] and enc.on_pose(T0, skewed, T0) == []
+    assert diag.drops["bad_pose"] == 2 and len(enc.poses) == 0
+    assert enc.on_cloud(frame.clouds["cav_1"], T0, T0) == []          # still waits for a pose
+
+
+def test_feature_with_mirrored_pose_is_dropped(runner, scene, feats):
+    frame, _ = scene
+    diag, msgs = _diag()
+    fus = FusionCore(FusionParams(ego_id="cav_0"), runner, diag)
+    mirror = frame.poses["cav_1"] @ np.diag([1.0, -1.0, 1.0, 1.0])
+    assert fus.on_feature(_fields_at(feats, "cav_1", T0, sensor_pose=mirror), T0, "cav_1") == []
+    assert dict(diag.drops) == {"pose": 1} and "cav_1" in msgs[0] and str(T0) in msgs[0]
+
+
+def test_encoder_shares_only_xyzi_columns(scene):
+    frame, _ = scene
+    diag, _ = _diag()
+    enc = EncoderCore(EncoderParams(agent_id="cav_1", mode="early"), None, diag)
+    cloud = frame.clouds["cav_1"]
+    ring = np.concatenate([cloud, np.ones((len(cloud), 2), np.float32)], axis=1)   # (N, 6)
+    enc.on_pose(T0, frame.poses["cav_1"], T0)
+    (o,) = enc.on_cloud(ring, T0, T0)
+    np.testing.assert_array_equal(o.points, cloud)
+
+
+def test_fusion_refuses_malformed_shared_cloud(runner):
+    diag, msgs = _diag()
+    fus = FusionCore(FusionParams(ego_id="cav_0", mode="early"), runner, diag)
+    assert fus.on_points("cav_1", T0, np.zeros(12, np.float32), 48, T0) == []
+    assert fus.on_points("cav_1", T0 + 1, np.zeros((5, 3), np.float32), 60, T0) == []
+    assert dict(diag.drops) == {"malformed_cloud": 2} and "(5, 3)" in msgs[1]
+
+
+def test_fusion_buffer_overflow_is_counted(runner, scene, feats):
+    diag, msgs = _diag()
+    fus = FusionCore(FusionParams(ego_id="cav_0", buffer_per_agent=3), runner, diag)
+    for k in range(5):       # the ego is silent: cav_1's contributions pile up
+        assert fus.on_feature(_fields_at(feats, "cav_1", T0 + k * 100 * MS), T0, "cav_1") == []
+    assert dict(diag.drops) == {"buffer_overflow": 2}
+    assert len(fus._buf["cav_1"]) == 3 and min(fus._buf["cav_1"]) == T0 + 200 * MS
+    assert str(T0) in msgs[0] and "max 3" in msgs[0]
+
+
+def test_clouds_waiting_for_a_pose_are_capped(scene):
+    frame, _ = scene
+    diag, msgs = _diag()
+    # A clock that never advances (use_sim_time without /clock): the wait alone never expires.
+    enc = EncoderCore(EncoderParams(agent_id="cav_1", mode="early", max_pending=4,
+                                    future_tolerance_s=-1.0), None, diag)
+    for k in range(10):
+        assert enc.on_cloud(frame.clouds["cav_1"], T0 + k * 100 * MS, T0) == []
+    assert len(enc._pending) == 4 and diag.drops["missing_pose"] == 6
+    assert any(str(T0) in m and "wait for a pose" in m for m in msgs)
+    (o,) = enc.on_pose(T0 + 900 * MS, frame.poses["cav_1"], T0)   # the newest still goes out
+    assert o.stamp_ns == T0 + 900 * MS
+
+
+def test_payloads_waiting_for_a_shared_pose_are_capped(runner):
+    diag, _ = _diag()
+    fus = FusionCore(FusionParams(ego_id="cav_0", mode="early"), runner, diag)
+    fus.pairer.size = 3
+    pts = np.ones((5, 4), np.float32)
+    for k in range(7):
+        fus.on_points("cav_1", T0 + k * 100 * MS, pts, 80, T0)
+    assert len(fus.pairer._items["cav_1"]) == 3 and diag.drops["missing_pose"] == 4
+
+
+def test_marker_lifetime_is_exact_in_the_message():
+    from geometry_msgs.msg import Point
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from v2x_ahd_ros.runtime.markers import build_marker_array
+
+    boxes = np.array([[1.0, 2.0, -1.0, 4.0, 2.0, 1.5, 0.3]])
+    arr = build_marker_array(marker_dicts(boxes, np.array([0.9]), frame_id="cav_0/lidar",
+                                          stamp_ns=T0 + 7, lifetime_s=2.3),
+                             MarkerArray, Marker, Point)
+    # divmod(2.3, 1.0)[1] * 1e9 truncates to 299999999 ns
+    assert [(m.lifetime.sec, m.lifetime.nanosec) for m in arr.markers] == [(2, 300_000_000)] * 3
+    line = arr.markers[1]
+    assert len(line.points) == 28 and (line.header.stamp.sec, line.header.stamp.nanosec) == (1, 7)
+    ref = marker_dicts(boxes, np.array([0.9]), frame_id="f", stamp_ns=0)[1]["points"]
+    np.testing.assert_array_equal([[p.x, p.y, p.z] for p in line.points], ref)
+
+
+def test_repeated_stamp_of_a_waiting_cloud_is_counted(scene):
+    frame, _ = scene
+    diag, msgs = _diag()
+    enc = EncoderCore(EncoderParams(agent_id="cav_1", mode="early"), None, diag)
+    cloud = frame.clouds["cav_1"]
+    assert enc.on_cloud(cloud[:100], T0, T0) == [] and enc.on_cloud(cloud, T0, T0) == []
+    assert dict(diag.drops) == {"repeated_stamp": 1} and "already waiting" in msgs[0]
+    (o,) = enc.on_pose(T0, frame.poses["cav_1"], T0)
+    assert o.n_points == len(cloud)                      # the newer copy was kept

@@ -72,8 +72,9 @@ class FeatureError(ValueError):
 
 def wire_dtype_code(name: str | int) -> int:
     """``"float16"``/``"float32"`` (or the code itself) -> message dtype code."""
-    if isinstance(name, int) and name in _WIRE_DTYPES:
-        return name
+    # np.integer too: codes read back from arrays or messages are often numpy scalars.
+    if isinstance(name, (int, np.integer)) and int(name) in _WIRE_DTYPES:
+        return int(name)
     if name not in _DTYPE_NAMES:
         raise FeatureError("dtype", f"unknown wire dtype {name!r} (valid: {sorted(_DTYPE_NAMES)})")
     return _DTYPE_NAMES[name]
@@ -233,7 +234,8 @@ def decode_feature(fields: dict[str, Any], spec: FeatureSpec) -> DecodedFeature:
     grid = fields.get("grid", {})
     for k in GRID_KEYS:
         got, want = grid.get(k), spec.grid[k]
-        if got is None or abs(float(got) - float(want)) > _GRID_TOL:
+        # Written as "not <=" so that a NaN value (every comparison False) is refused too.
+        if got is None or not abs(float(got) - float(want)) <= _GRID_TOL:
             raise FeatureError("grid", f"{where}: grid {k} = {got} != expected {want}")
     model_id = str(fields.get("model_id", ""))
     if model_id != spec.model_id:

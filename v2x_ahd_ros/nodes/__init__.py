@@ -48,6 +48,7 @@ def guarded(method: Callable[..., None]) -> Callable[..., None]:
     import functools
 
     @functools.wraps(method)
+    # Also used on timers: a failing diagnostics or discovery tick must not end the spin either.
     def wrapper(self: Any, *args: Any) -> None:
         try:
             method(self, *args)
@@ -58,10 +59,12 @@ def guarded(method: Callable[..., None]) -> Callable[..., None]:
 
 
 def stamp_ns(stamp: Any) -> int:
+    """``builtin_interfaces/Time`` -> int nanoseconds."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def now_ns(node: Node) -> int:
+    """The node clock (sim time under ``use_sim_time``) in int nanoseconds."""
     return int(node.get_clock().now().nanoseconds)
 
 

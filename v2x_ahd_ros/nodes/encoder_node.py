@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import array
 import sys
+from typing import Any
 
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
@@ -106,8 +107,9 @@ class EncoderNode(Node):
         from diagnostic_msgs.msg import DiagnosticArray
 
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(PointCloud2, p["points_topic"] or f"/{agent}/lidar/points",
-                                 self._on_cloud, sensor_qos(p["qos_depth"]))
+        self._points_topic = p["points_topic"] or f"/{agent}/lidar/points"
+        self.create_subscription(PointCloud2, self._points_topic, self._on_cloud,
+                                 sensor_qos(p["qos_depth"]))
         if p["pose_source"] == "pose":
             self.create_subscription(PoseStamped, p["pose_topic"] or f"/{agent}/pose",
                                      self._on_pose, reliable_qos(p["pose_qos_depth"]))
@@ -132,7 +134,7 @@ class EncoderNode(Node):
             pts, stats = cloud_to_xyzi(msg)
         except PointCloudError as exc:
             self.diag.drop("malformed_cloud", f"{self.params.agent_id}: cloud at stamp {stamp} "
-                                              f"ns on {self.p['points_topic'] or 'points'}: {exc}")
+                                              f"ns on {self._points_topic}: {exc}")
             return
         self._publish(self.core.on_cloud(pts, stamp, now_ns(self), msg.header.frame_id,
                                          stats.nonfinite_dropped))
@@ -142,12 +144,12 @@ class EncoderNode(Node):
         self._pose(msg.header.frame_id, stamp_ns(msg.header.stamp), msg.pose)
 
     @guarded
-    def _on_tf(self, msg) -> None:  # noqa: ANN001 (tf2_msgs is imported lazily)
+    def _on_tf(self, msg: Any) -> None:   # tf2_msgs/TFMessage, imported lazily
         for t in msg.transforms:
             if t.child_frame_id == self.params.frame_id:
                 self._pose(t.header.frame_id, stamp_ns(t.header.stamp), t.transform)
 
-    def _pose(self, frame_id: str, stamp: int, pose) -> None:  # noqa: ANN001
+    def _pose(self, frame_id: str, stamp: int, pose: Any) -> None:
         if frame_id and frame_id != self.params.world_frame_id:
             self.diag.drop("pose_frame", f"{self.params.agent_id}: pose at {stamp} ns is in "
                                          f"'{frame_id}', expected '{self.params.world_frame_id}'")
@@ -163,6 +165,7 @@ class EncoderNode(Node):
     def _on_poll(self) -> None:
         self._publish(self.core.poll(now_ns(self)))
 
+    @guarded
     def _on_diag(self) -> None:
         self.pub_diag.publish(diagnostic_array(self, self.diag, self.params.agent_id,
                                                {"mode": self.params.mode}))

@@ -127,6 +127,7 @@ class FusionNode(Node):
             self.create_subscription(PointCloud2, f"/{agent}/shared_points",
                                      lambda b, a=agent: self._on_points(a, b), q, raw=True)
 
+    @guarded
     def _discover(self) -> None:
         suffix = SUFFIX[self.params.mode]
         for name, _types in self.get_topic_names_and_types():
@@ -197,7 +198,8 @@ class FusionNode(Node):
         try:
             T = pose_to_matrix(msg.pose)
         except ValueError as exc:
-            self.diag.drop("bad_pose", f"agent '{agent}': shared pose: {exc}")
+            self.diag.drop("bad_pose", f"agent '{agent}': shared pose at "
+                                       f"{stamp_ns(msg.header.stamp)} ns: {exc}")
             return
         self._publish(self.core.on_shared_pose(agent, stamp_ns(msg.header.stamp), T,
                                                now_ns(self)))
@@ -206,6 +208,7 @@ class FusionNode(Node):
     def _on_poll(self) -> None:
         self._publish(self.core.poll(now_ns(self)))
 
+    @guarded
     def _on_diag(self) -> None:
         self.pub_diag.publish(diagnostic_array(self, self.diag, f"{self.params.ego_id}/fusion",
                                                {"mode": self.params.mode}))

@@ -44,6 +44,9 @@ class EncoderParams:
     pose_tolerance_s: float = 0.02      # |cloud stamp - pose stamp| accepted for a match
     pose_wait_s: float = 0.2            # how long a cloud waits for its pose
     future_tolerance_s: float = 0.5     # stamps further ahead of the clock are refused (<0: off)
+    # Clouds waiting for a pose, at most. The wait is measured on the node clock, which may not
+    # advance (use_sim_time without /clock): the cap keeps memory bounded even then.
+    max_pending: int = 16
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -115,12 +118,17 @@ class PoseBuffer:
 
 
 def valid_pose(T: np.ndarray) -> bool:
-    """A finite rigid transform (rotation orthonormal to 1e-3)."""
+    """A finite rigid transform: rotation orthonormal to 1e-3 with det +1, bottom row 0 0 0 1.
+
+    An orthonormal matrix with det -1 is a reflection (mirrors the cloud left/right), and a
+    bottom row other than (0, 0, 0, 1) makes ``inv_se3`` silently wrong; both are refused.
+    """
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
         return False
     R = T[:3, :3]
-    return bool(np.abs(R @ R.T - np.eye(3)).max() < 1e-3)
+    return bool(np.abs(R @ R.T - np.eye(3)).max() < 1e-3 and np.linalg.det(R) > 0
+                and np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() < 1e-9)
 
 
 class EncoderCore:
@@ -175,6 +183,8 @@ class EncoderCore:
         if pts.ndim != 2 or pts.shape[1] < 4:
             self.diag.drop("malformed_cloud", f"{where}: points of shape {pts.shape}, need (N, 4)")
             return []
+        # Extra columns (ring, time...) would otherwise reach the shared cloud of early mode.
+        pts = pts[:, :4]
         finite = np.isfinite(pts[:, :3]).all(axis=1)
         n_bad = int((~finite).sum()) + int(nonfinite_dropped)
         if n_bad:
@@ -182,7 +192,7 @@ class EncoderCore:
             self.diag.note("nonfinite_points", f"{where}: removed {n_bad} non-finite points")
         bad_i = ~np.isfinite(pts[:, 3])
         if bad_i.any():
-            pts = pts[:, :4].copy()
+            pts = pts.copy()            # never write into the caller's array
             pts[bad_i, 3] = 0.0
             self.diag.note("nonfinite_intensity", f"{where}: {int(bad_i.sum())} non-finite "
                                                   "intensities set to 0")
@@ -194,9 +204,17 @@ class EncoderCore:
             self.diag.note("subsampled", f"{where} has {pts.shape[0]} points > max_points "
                                          f"{self.p.max_points}: subsampled deterministically")
             pts = subsample(pts, self.p.max_points)
-        self._pending = [c for c in self._pending if c[0] != stamp_ns]
+        if any(c[0] == stamp_ns for c in self._pending):
+            # Same rule as for a processed stamp, but the newer copy replaces the waiting one.
+            self.diag.drop("repeated_stamp", f"{where} is already waiting for its pose (the "
+                                             "newer copy replaces it)")
+            self._pending = [c for c in self._pending if c[0] != stamp_ns]
         self._pending.append((stamp_ns, pts, now_ns))
         self._pending.sort(key=lambda c: c[0])
+        while len(self._pending) > self.p.max_pending:
+            old = self._pending.pop(0)[0]
+            self.diag.drop("missing_pose", f"{self.p.agent_id}: cloud at stamp {old} ns dropped, "
+                                           f"{self.p.max_pending} newer clouds wait for a pose")
         return self._drain(now_ns)
 
     def poll(self, now_ns: int) -> list[EncoderOutput]:

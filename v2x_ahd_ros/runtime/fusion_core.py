@@ -13,7 +13,9 @@ agent's pose ``T_map_sensor``. Gathering rules (every refusal is a counted, thro
 * a second contribution of the same agent for the same stamp is a ``duplicate_agent`` (the first
   is kept); an agent not in the configured list is ``unknown_agent``; a contribution whose
   ``agent_id`` disagrees with the topic it came on is ``agent_mismatch``;
-* ego stamps that do not advance are ``out_of_order``; stamps ahead of the clock ``future_stamp``.
+* ego stamps that do not advance are ``out_of_order``; stamps ahead of the clock ``future_stamp``;
+* an agent holding more than ``buffer_per_agent`` unused contributions loses its oldest one
+  (``buffer_overflow``), so an agent running ahead of a silent ego cannot grow the buffer.
 
 Order of the fused agents: ego first, then the others by planar distance (ties by name), the
 order of ``data/view.py``'s samples, so live and offline results agree (early fusion's pillars
@@ -51,7 +53,7 @@ class FusionParams:
     future_tolerance_s: float = 0.5     # < 0: no check
     ego_sensor_height: float = 1.8      # early mode (the ego's cloud carries no height)
     frame_id: str = ""                  # default <ego>/lidar
-    buffer_per_agent: int = 8
+    buffer_per_agent: int = 8           # unused contributions kept per agent (oldest dropped)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -100,6 +102,7 @@ class PosePairer:
 
     def add_pose(self, agent: str, stamp_ns: int, T: np.ndarray, now_ns: int
                  ) -> list[tuple[str, int, Any, int, np.ndarray]]:
+        """Store a shared pose; returns the (agent, stamp, payload, nbytes, T) now paired."""
         if not valid_pose(T):
             self.diag.drop("bad_pose", f"{agent}: shared pose at {stamp_ns} ns is not a finite "
                                        "rigid transform")
@@ -112,12 +115,20 @@ class PosePairer:
 
     def add_item(self, agent: str, stamp_ns: int, payload: Any, nbytes: int, now_ns: int
                  ) -> list[tuple[str, int, Any, int, np.ndarray]]:
+        """Store a payload until its pose arrives; returns what is now paired."""
         items = self._items.setdefault(agent, {})
         if stamp_ns in items:
             self.diag.drop("duplicate_agent", f"agent '{agent}' sent two payloads for stamp "
                                               f"{stamp_ns} ns (kept the first)")
             return []
         items[stamp_ns] = (payload, nbytes, now_ns)
+        # The wait runs on the node clock, which may stand still (use_sim_time, no /clock):
+        # cap the payloads held so memory stays bounded regardless.
+        while len(items) > self.size:
+            old = min(items)
+            del items[old]
+            self.diag.drop("missing_pose", f"agent '{agent}': payload at {old} ns dropped, "
+                                           f"{self.size} newer ones wait for their shared pose")
         return self._match(agent, now_ns)
 
     def _match(self, agent: str, now_ns: int) -> list[tuple[str, int, Any, int, np.ndarray]]:
@@ -135,6 +146,7 @@ class PosePairer:
         return out
 
     def poll(self, now_ns: int) -> list[tuple[str, int, Any, int, np.ndarray]]:
+        """Expire payloads that waited longer than the pose wait."""
         out = []
         for agent in list(self._items):
             out += self._match(agent, now_ns)
@@ -170,6 +182,11 @@ class FusionCore:
         except FeatureError as exc:
             self.diag.drop(exc.reason, f"{exc} (topic agent: {topic_agent})")
             return []
+        if not valid_pose(f.T_map_sensor):
+            # decode_feature only checks finiteness; a scaled or mirrored pose would warp wrongly.
+            self.diag.drop("pose", f"feature from agent '{f.agent_id}' stamp {f.stamp_ns} ns: "
+                                   "sensor pose is not a rigid transform")
+            return []
         if not self._check_agent(f.agent_id, topic_agent, f.stamp_ns):
             return []
         c = Contribution(f.agent_id, f.stamp_ns, f.T_map_sensor, f.tensor,
@@ -195,6 +212,11 @@ class FusionCore:
         if not self._check_agent(agent, agent, stamp_ns, frame_id):
             return []
         pts = np.asarray(points, np.float32)
+        if pts.ndim != 2 or pts.shape[1] < 4:
+            self.diag.drop("malformed_cloud", f"agent '{agent}' shared cloud at {stamp_ns} ns has "
+                                              f"shape {pts.shape}, need (N, 4)")
+            return []
+        pts = pts[:, :4]
         pts = pts[np.isfinite(pts[:, :3]).all(axis=1)]
         if len(pts) == 0:
             self.diag.drop("empty_cloud", f"agent '{agent}' shared an empty cloud at {stamp_ns} ns")
@@ -203,6 +225,7 @@ class FusionCore:
 
     def on_shared_pose(self, agent: str, stamp_ns: int, T: np.ndarray, now_ns: int
                        ) -> list[FusionOutput]:
+        """An agent's shared pose (late/early modes); pairs it with the payload of its stamp."""
         if not self._check_agent(agent, agent, stamp_ns):
             return []
         return self._paired(self.pairer.add_pose(agent, stamp_ns, T, now_ns), now_ns)
@@ -230,7 +253,11 @@ class FusionCore:
             return []
         buf[c.stamp_ns] = c
         while len(buf) > self.p.buffer_per_agent:
-            del buf[min(buf)]
+            old = min(buf)
+            del buf[old]
+            self.diag.drop("buffer_overflow", f"agent '{c.agent_id}': {len(buf) + 1} contributions "
+                                              f"waiting for an ego sweep (max "
+                                              f"{self.p.buffer_per_agent}); dropped stamp {old} ns")
         return self._fire_complete(now_ns)
 
     def poll(self, now_ns: int) -> list[FusionOutput]:
@@ -260,8 +287,10 @@ class FusionCore:
     def _paired(self, items: list[tuple[str, int, Any, int, np.ndarray]], now_ns: int
                 ) -> list[FusionOutput]:
         out: list[FusionOutput] = []
+        # Late/early payloads carry no sensor height; only the ego's is ever read (the frame's
+        # height normalization), and that is the ego_sensor_height parameter.
+        h = self.p.ego_sensor_height
         for agent, stamp, payload, nbytes, T in items:
-            h = self.p.ego_sensor_height
             out += self.add(Contribution(agent, stamp, T, payload, nbytes, h, now_ns), now_ns)
         return out
 

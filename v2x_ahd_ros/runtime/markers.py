@@ -66,9 +66,13 @@ def build_marker_array(dicts: list[dict[str, Any]], marker_array_cls: Any, marke
         m.pose.orientation.w = 1.0
         m.scale.x, m.scale.y, m.scale.z = map(float, d["scale"])
         m.color.r, m.color.g, m.color.b, m.color.a = map(float, d["color"])
-        sec, frac = divmod(d["lifetime_s"], 1.0)
-        m.lifetime.sec, m.lifetime.nanosec = int(sec), int(frac * 1e9)
+        # Rounded in integer ns: int(0.3 * 1e9) would give 299999999.
+        m.lifetime.sec, m.lifetime.nanosec = divmod(int(round(d["lifetime_s"] * 1e9)),
+                                                    1_000_000_000)
         m.text = d["text"]
-        m.points = [point_cls(x=float(x), y=float(y), z=float(z)) for x, y, z in d["points"]]
+        # rclpy needs one Point object per vertex (K * 28 of them); tolist() converts the whole
+        # array to Python floats in C instead of one numpy scalar cast per coordinate.
+        m.points = [point_cls(x=x, y=y, z=z)
+                    for x, y, z in np.asarray(d["points"], dtype=np.float64).tolist()]
         arr.markers.append(m)
     return arr

@@ -14,6 +14,7 @@ bench/gpu_bench.py (CUDA); neither imports rclpy through this module.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
@@ -57,7 +58,7 @@ class StagedPipeline:
                                           cfg.compression.wire_dtype)
 
     @contextmanager
-    def _stage(self, times: StageTimes, key: str):
+    def _stage(self, times: StageTimes, key: str) -> Iterator[None]:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         t0, c0 = time.perf_counter(), time.process_time()

@@ -399,18 +399,27 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
         _log(f"a node died: {e}")
         raise
     finally:
-        spinning.set()
-        if spin_thread is not None:
-            spin_thread.join(timeout=5.0)
-        if recorder is not None:
-            recorder.drain(executor, quiet_s=0.2, max_s=3.0)
-            recorder.close()
-        res.exit_codes = launcher.stop()
-        node_log.close()
-        executor.shutdown()
-        node.destroy_node()
-        play_node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+        # A second Ctrl-C (KeyboardInterrupt from _raise_interrupt) or a failing drain must not
+        # skip launcher.stop(): the nested finally blocks always reach it.
+        try:
+            spinning.set()
+            if spin_thread is not None:
+                spin_thread.join(timeout=5.0)
+            if recorder is not None:
+                try:
+                    recorder.stop_discovery()
+                    recorder.drain(executor, quiet_s=0.2, max_s=3.0)
+                finally:
+                    recorder.close()
+        finally:
+            try:
+                res.exit_codes = launcher.stop()
+            finally:
+                node_log.close()
+                executor.shutdown()
+                node.destroy_node()
+                play_node.destroy_node()
+                rclpy.try_shutdown(context=ctx)
 
     for stamp in res.frames_played:
         if stamp in received:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import os
 import signal
 import subprocess
 import sys
@@ -87,13 +88,34 @@ def _param_literal(value: Any) -> str:
     return str(value)
 
 
-def _pdeathsig() -> None:
-    # Runs in the child between fork and exec. The signal fires when the *thread* that started
-    # the child ends, so call Launcher.start from a thread that lives as long as the nodes.
+_PR_SET_PDEATHSIG = 1
+
+
+def _load_prctl() -> Any:
     try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
+        return ctypes.CDLL("libc.so.6", use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+# Loaded once in the parent: dlopen() between fork and exec can deadlock when another thread
+# (a log pump) held the loader lock at fork time; the child then only makes the syscall.
+_PRCTL = _load_prctl()
+
+
+def _pdeathsig_hook() -> Callable[[], None]:
+    """preexec_fn for one child: PR_SET_PDEATHSIG(SIGTERM), bound to the current process."""
+    parent = os.getpid()
+
+    def hook() -> None:
+        # The signal fires when the *thread* that started the child ends, so call
+        # Launcher.start from a thread that lives as long as the nodes.
+        if _PRCTL is not None:
+            _PRCTL(_PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent:     # the launcher died before prctl took effect
+            os._exit(1)
+
+    return hook
 
 
 class _Child:
@@ -142,13 +164,21 @@ class Launcher:
 
     # -- life cycle -----------------------------------------------------------------------------
     def start(self) -> None:
-        for spec in self.specs:
-            cmd = spec.command(self.python)
-            proc = subprocess.Popen(cmd, env=self.env, stdin=subprocess.DEVNULL,
-                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                    start_new_session=True, preexec_fn=_pdeathsig)
-            self.children[spec.label] = _Child(spec, proc, self.log)
-            self.log(f"[launch] started {spec.label} (pid {proc.pid}): {' '.join(cmd[1:])}")
+        """Start every child; if one cannot be started, stop those already running and raise."""
+        hook = _pdeathsig_hook()
+        try:
+            for spec in self.specs:
+                cmd = spec.command(self.python)
+                proc = subprocess.Popen(cmd, env=self.env, stdin=subprocess.DEVNULL,
+                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                        start_new_session=True, preexec_fn=hook)
+                self.children[spec.label] = _Child(spec, proc, self.log)
+                self.log(f"[launch] started {spec.label} (pid {proc.pid}): {' '.join(cmd[1:])}")
+        except BaseException:
+            # A library caller's `with Launcher(...)` never reaches __exit__ when __enter__
+            # raises, and PDEATHSIG only fires when this process ends: stop them here.
+            self.stop(grace=2.0)
+            raise
 
     def dead(self) -> list[tuple[str, int]]:
         """Children that have exited: (label, returncode)."""
@@ -343,8 +373,8 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     launcher = Launcher(specs, domain_id=args.domain_id, grace=args.grace)
-    launcher.start()
     try:
+        launcher.start()
         rc = _supervise(launcher, stop, args.wait_ready, len(specs))
     finally:
         codes = launcher.stop()

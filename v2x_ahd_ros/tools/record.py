@@ -156,6 +156,11 @@ class Recorder:
             if self.verbose:
                 print(f"recording {name} [{types[0]}]", flush=True)
 
+    def stop_discovery(self) -> None:
+        """No new subscriptions from now on (at shutdown: a topic appearing during the drain
+        would otherwise start a fresh, partial recording)."""
+        self._timer.cancel()
+
     def matched(self, topic: str) -> int:
         """Publishers matched by our subscription of ``topic`` (0 when not subscribed yet)."""
         sub = self._subs.get(topic)
@@ -201,6 +206,7 @@ class Recorder:
             self.writer.close()
 
     def table(self) -> str:
+        """Messages recorded per topic, plus the total and the output path."""
         width = max([len(t) for t in self.types] + [5])
         lines = [f"{'topic':<{width}}  messages"]
         lines += [f"{t:<{width}}  {self.counts[t]:8d}" for t in sorted(self.types)]
@@ -247,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         t_end = None if args.duration is None else time.monotonic() + args.duration
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
             executor.spin_once(timeout_sec=0.1)
+        recorder.stop_discovery()
         recorder.drain(executor)
         recorder.close()
         print(recorder.table(), flush=True)
