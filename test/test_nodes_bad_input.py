@@ -226,3 +226,21 @@ def test_missing_required_parameter_exits_nonzero(tmp_path):
     p.proc.wait(60)
     assert p.stop() == 2
     assert "parameter agent_id is required" in p.log()
+
+
+def test_sigusr1_dumps_the_node_threads_and_the_node_keeps_running(tmp_path):
+    """What the launcher asks of a node that ignores SIGINT/SIGTERM before it kills it."""
+    import signal
+
+    env = ros_test_env(100 + (os.getpid() * 7 + 17) % 100)
+    p = NodeProcess("encoder", {"mode": "early", "agent_id": "cav_9"}, env, tmp_path)
+    deadline = time.monotonic() + 60
+    while "ready" not in p.log() and p.alive() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert "ready" in p.log(), p.log()
+    p.proc.send_signal(signal.SIGUSR1)
+    while "most recent call first" not in p.log() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert "most recent call first" in p.log() and "run_node" in p.log(), p.log()
+    assert p.alive()
+    assert p.stop() == 0

@@ -6,6 +6,8 @@ QoS profiles, and the ``main()`` wrapper (spin, clean shutdown on Ctrl-C / exter
 
 from __future__ import annotations
 
+import faulthandler
+import signal
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -101,6 +103,9 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
 
     0 after an orderly stop, 2 when the node could not be built (bad parameters, checkpoint).
     """
+    # A node that hangs on shutdown gets SIGUSR1 from the launcher before SIGKILL: the
+    # tracebacks of all its threads then show in its log, where it hung.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     rclpy.init(args=args)
     node = None
     code = 0

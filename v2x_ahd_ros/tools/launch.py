@@ -6,8 +6,10 @@ environment (FastDDS profile, localhost-only discovery, one domain id). Their ou
 line by line with a ``[encoder cav_0]`` style prefix.
 
 Shutdown (SIGINT/SIGTERM to the launcher, or :meth:`Launcher.stop`): SIGINT to every child, wait
-``grace`` seconds, then SIGTERM, then SIGKILL. A child that dies on its own makes the launcher
-stop the rest and exit non-zero. Children get PR_SET_PDEATHSIG so none outlives a killed launcher.
+``grace`` seconds, then SIGTERM, then SIGKILL (this package's nodes first get SIGUSR1, which
+makes them print all threads' tracebacks: a hang at shutdown shows where it is). A child that
+dies on its own makes the launcher stop the rest and exit non-zero. Children get
+PR_SET_PDEATHSIG so none outlives a killed launcher.
 
 Library use (the demo):
 
@@ -67,6 +69,12 @@ class NodeSpec:
     subscribes: tuple[str, ...] = ()             # ... and these are subscribed by it
     listens_to: tuple[str, ...] = ()             # labels of nodes it must subscribe to (links)
     extra_args: tuple[str, ...] = ()             # more --ros-args (e.g. "-r", "in:=/x")
+
+    @property
+    def dumps_tracebacks(self) -> bool:
+        """This project's nodes (``nodes.run_node``) print all threads' tracebacks on SIGUSR1;
+        for any other program SIGUSR1 would be fatal, so it is not sent."""
+        return self.module.startswith("v2x_ahd_ros.nodes.")
 
     def command(self, python: str = sys.executable) -> list[str]:
         cmd = [python, "-m", self.module, "--ros-args", "-r", f"__ns:={self.namespace}"]
@@ -207,6 +215,13 @@ class Launcher:
                 break
             for c in self.children.values():
                 if c.proc.poll() is None:
+                    if sig == signal.SIGKILL and c.spec.dumps_tracebacks:
+                        # Nodes dump all their threads' tracebacks on SIGUSR1 (run_node), so the
+                        # log shows where a node hung before it is killed.
+                        self.log(f"[launch] {c.spec.label} ignored SIGINT and SIGTERM: asking "
+                                 "for its tracebacks (SIGUSR1)")
+                        c.proc.send_signal(signal.SIGUSR1)
+                        time.sleep(0.5)
                     self.log(f"[launch] {c.spec.label} still running: sending {sig.name}")
                     c.proc.send_signal(sig)
         codes = {}
