@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from v2x_ahd_ros.geometry import pose_to_matrix, set_pose
+from v2x_ahd_ros.geometry import is_rigid_transform, pose_to_matrix, set_pose
 
 __all__ = [
     "AGENT_INFRASTRUCTURE",
@@ -242,8 +242,8 @@ def decode_feature(fields: dict[str, Any], spec: FeatureSpec) -> DecodedFeature:
         raise FeatureError("model_id", f"{where}: model_id '{model_id}' != expected "
                                        f"'{spec.model_id}' (different checkpoint)")
     T = np.asarray(fields.get("sensor_pose"), dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise FeatureError("pose", f"{where}: sensor pose is not a finite 4x4")
+    if not is_rigid_transform(T):      # a scaled or mirrored pose would warp the map wrongly
+        raise FeatureError("pose", f"{where}: sensor pose is not a finite rigid 4x4 transform")
     sensor_height = float(fields.get("sensor_height", np.nan))
     if not np.isfinite(sensor_height):
         raise FeatureError("pose", f"{where}: sensor_height is not finite")

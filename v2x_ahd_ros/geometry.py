@@ -19,6 +19,7 @@ __all__ = [
     "boxes_to_corners",
     "corners_to_boxes",
     "inv_se3",
+    "is_rigid_transform",
     "points_in_boxes",
     "matrix_to_pose_dict",
     "matrix_to_transform_dict",
@@ -180,6 +181,20 @@ def inv_se3(T: np.ndarray) -> np.ndarray:
     out[..., :3, 3] = -np.einsum("...ij,...j->...i", rt, T[..., :3, 3])
     out[..., 3, 3] = 1.0
     return out
+
+
+def is_rigid_transform(T: np.ndarray) -> bool:
+    """A finite 4x4 rigid transform: rotation orthonormal to 1e-3 with det +1, bottom row 0 0 0 1.
+
+    An orthonormal matrix with det -1 is a reflection (mirrors a cloud left/right), and a bottom
+    row other than (0, 0, 0, 1) makes ``inv_se3`` silently wrong; both are refused.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        return False
+    R = T[:3, :3]
+    return bool(np.abs(R @ R.T - np.eye(3)).max() < 1e-3 and np.linalg.det(R) > 0
+                and np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() < 1e-9)
 
 
 def relative_transform(T_map_ego: np.ndarray, T_map_agent: np.ndarray) -> np.ndarray:

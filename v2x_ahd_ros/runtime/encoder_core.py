@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from v2x_ahd_ros.features import FeatureError, FeatureSpec, encode_feature
+from v2x_ahd_ros.geometry import is_rigid_transform
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
 
 __all__ = ["EncoderCore", "EncoderOutput", "EncoderParams", "PoseBuffer", "MODES", "subsample"]
@@ -117,20 +118,6 @@ class PoseBuffer:
         return len(self._stamps)
 
 
-def valid_pose(T: np.ndarray) -> bool:
-    """A finite rigid transform: rotation orthonormal to 1e-3 with det +1, bottom row 0 0 0 1.
-
-    An orthonormal matrix with det -1 is a reflection (mirrors the cloud left/right), and a
-    bottom row other than (0, 0, 0, 1) makes ``inv_se3`` silently wrong; both are refused.
-    """
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        return False
-    R = T[:3, :3]
-    return bool(np.abs(R @ R.T - np.eye(3)).max() < 1e-3 and np.linalg.det(R) > 0
-                and np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() < 1e-9)
-
-
 class EncoderCore:
     """See the module docstring. ``runner`` is a :class:`ModelRunner` (None only in early mode)."""
 
@@ -152,7 +139,7 @@ class EncoderCore:
     # -- inputs --------------------------------------------------------------------------------
     def on_pose(self, stamp_ns: int, T_map_sensor: np.ndarray, now_ns: int) -> list[EncoderOutput]:
         """Store a pose; process clouds that were waiting for it."""
-        if not valid_pose(T_map_sensor):
+        if not is_rigid_transform(T_map_sensor):
             self.diag.drop("bad_pose", f"{self.p.agent_id}: pose at stamp {stamp_ns} ns is not a "
                                        "finite rigid transform")
             return []

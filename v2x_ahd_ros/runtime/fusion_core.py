@@ -32,9 +32,9 @@ from typing import Any
 import numpy as np
 
 from v2x_ahd_ros.features import FeatureError, FeatureSpec, decode_feature
-from v2x_ahd_ros.geometry import inv_se3, transform_boxes, transform_points
+from v2x_ahd_ros.geometry import inv_se3, is_rigid_transform, transform_boxes, transform_points
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
-from v2x_ahd_ros.runtime.encoder_core import MODES, valid_pose
+from v2x_ahd_ros.runtime.encoder_core import MODES
 
 __all__ = ["Contribution", "FusionCore", "FusionOutput", "FusionParams", "PosePairer"]
 
@@ -103,7 +103,7 @@ class PosePairer:
     def add_pose(self, agent: str, stamp_ns: int, T: np.ndarray, now_ns: int
                  ) -> list[tuple[str, int, Any, int, np.ndarray]]:
         """Store a shared pose; returns the (agent, stamp, payload, nbytes, T) now paired."""
-        if not valid_pose(T):
+        if not is_rigid_transform(T):
             self.diag.drop("bad_pose", f"{agent}: shared pose at {stamp_ns} ns is not a finite "
                                        "rigid transform")
             return []
@@ -181,11 +181,6 @@ class FusionCore:
             f = decode_feature(fields, self.spec)
         except FeatureError as exc:
             self.diag.drop(exc.reason, f"{exc} (topic agent: {topic_agent})")
-            return []
-        if not valid_pose(f.T_map_sensor):
-            # decode_feature only checks finiteness; a scaled or mirrored pose would warp wrongly.
-            self.diag.drop("pose", f"feature from agent '{f.agent_id}' stamp {f.stamp_ns} ns: "
-                                   "sensor pose is not a rigid transform")
             return []
         if not self._check_agent(f.agent_id, topic_agent, f.stamp_ns):
             return []
