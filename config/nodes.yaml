@@ -1,59 +1,124 @@
-# ROS 2 parameters of the v2x_ahd_ros nodes (rclpy --params-file). Keys are `/**/<node>:` so they
-# also match nodes started in a namespace. Per-agent values (agent_id, agent_type,
-# sensor_height, ego_id, agents, checkpoint) are usually given on the command line or by
-# v2x-ahd-launch from the bag's agent list:
-#   python -m v2x_ahd_ros.nodes.encoder_node --ros-args --params-file config/nodes.yaml \
-#       -p agent_id:=cav_1 -p sensor_height:=1.8 -p checkpoint:=checkpoints/compact.pt
+# ROS 2 parameters of the v2x_ahd_ros nodes (rclpy --params-file), with their defaults.
+# GENERATED from v2x_ahd_ros/runtime/params.py by
+#   python -m v2x_ahd_ros.runtime.params --write
+# Edit the schema there, not this file; for your own deployment copy it and change
+# values (`python -m v2x_ahd_ros.runtime.params --check-file my.yaml` checks a copy).
+# Keys are `/**/<node>:` so they also match nodes started in a namespace. Per-agent
+# values (agent_id, agent_type, sensor_height, ego_id, agents, checkpoint) are usually
+# given on the command line or by v2x-ahd-launch from the bag's agent list.
+
 /**/encoder_node:
   ros__parameters:
-    agent_id: ""                 # required, e.g. cav_0 / rsu_0
-    agent_type: 0                # 0 vehicle, 1 infrastructure
-    sensor_height: 1.8           # m above ground (height normalization before the model)
-    mode: intermediate           # intermediate (features) | late (boxes) | early (raw cloud)
-    checkpoint: ""               # v2x_ahd/1 checkpoint (not needed in early mode)
-    device: auto                 # auto (CUDA when available) | cpu | cuda | cuda:N
-    threads: 1                   # torch CPU threads per node (0: torch default); with several
-                                 # nodes on a few shared cores, 1 each avoids thread contention
-    points_topic: ""             # default /<agent>/lidar/points
-    pose_source: pose            # pose (PoseStamped on pose_topic) | tf (map -> frame_id on tf_topic)
-    pose_topic: ""               # default /<agent>/pose
+    # agent name, e.g. cav_0, rsu_0 [required]
+    agent_id: ""
+    # 0 vehicle, 1 infrastructure (goes into the feature message) [0..1]
+    agent_type: 0
+    # m above ground; points get z += sensor_height - ref_sensor_height before the model [0..100]
+    sensor_height: 1.8
+    # what the agent shares (docs/nodes.md, fusion modes) [intermediate | late | early]
+    mode: intermediate
+    # v2x_ahd/1 checkpoint; required unless mode: early
+    checkpoint: ""
+    # torch device: auto (CUDA when available) | cpu | cuda | cuda:N
+    device: auto
+    # torch CPU threads (0: torch default); with several nodes on a few cores, 1 each avoids
+    # contention [0..256]
+    threads: 1
+    # cloud topic (empty: /<agent>/lidar/points)
+    points_topic: ""
+    # pose: PoseStamped on pose_topic; tf: the chain world_frame -> sensor_frame from /tf +
+    # /tf_static at the cloud's stamp [pose | tf]
+    pose_source: pose
+    # pose topic, pose_source: pose (empty: /<agent>/pose)
+    pose_topic: ""
+    # dynamic transforms (volatile), pose_source: tf
     tf_topic: /tf
-    frame_id: ""                 # default <agent>/lidar
-    world_frame_id: map
-    feature_topic: ""            # default /<agent>/feature (intermediate)
-    detections_topic: ""         # default /<agent>/detections_local (late)
-    shared_points_topic: ""      # default /<agent>/shared_points (early)
-    shared_pose_topic: ""        # default /<agent>/shared_pose (late, early)
-    qos_depth: 1                 # cloud subscription: sensor-data QoS, keep last N
+    # static transforms (transient local, never expire), pose_source: tf
+    tf_static_topic: /tf_static
+    # how long dynamic transforms are kept behind the newest one of their edge [0.1..3600]
+    tf_cache_s: 10.0
+    # a cloud stamp this far outside the stored span of an edge uses the nearest transform (0:
+    # interpolation only, as tf2) [0..10]
+    tf_max_extrapolation_s: 0.0
+    # the cloud's frame (empty: <agent>/lidar); with tf, the chain's child end
+    sensor_frame: ""
+    # frame the poses are in; with tf, the chain's root end
+    world_frame: map
+    # intermediate output (empty: /<agent>/feature)
+    feature_topic: ""
+    # late output (empty: /<agent>/detections_local)
+    detections_topic: ""
+    # early output (empty: /<agent>/shared_points)
+    shared_points_topic: ""
+    # late, early: matched pose (empty: /<agent>/shared_pose)
+    shared_pose_topic: ""
+    # cloud subscription: sensor-data QoS, keep last N [1..10000]
+    qos_depth: 1
+    # pose / tf subscriptions, keep last N [1..10000]
     pose_qos_depth: 50
+    # outputs: reliable, keep last N [1..10000]
     out_qos_depth: 5
-    max_points: 200000           # larger clouds are subsampled deterministically to this many
-    pose_tolerance_s: 0.02       # nearest pose within this of the cloud stamp is used
-    pose_wait_s: 0.2             # a cloud waits this long for its pose, then: drop missing_pose
-    future_tolerance_s: 0.5      # stamps further ahead of the node clock: drop (< 0 disables)
+    # larger clouds are subsampled deterministically to this many [1..1e+07; changeable at run
+    # time]
+    max_points: 200000
+    # the nearest pose within this of the cloud stamp matches [0..10; changeable at run time]
+    pose_tolerance_s: 0.02
+    # a cloud waits this long for its pose, then: drop missing_pose [0..60; changeable at run
+    # time]
+    pose_wait_s: 0.2
+    # stamps further ahead of the node clock are dropped (< 0 disables) [-1..3600; changeable at
+    # run time]
+    future_tolerance_s: 0.5
+    # timer that expires clouds still waiting for a pose [0.001..3600]
     poll_period_s: 0.05
+    # /diagnostics period [0.001..3600]
     diagnostics_period_s: 1.0
-    warn_period_s: 2.0           # throttle: one warning per drop reason per period
+    # warning throttle: one warning per drop reason per period [0..3600]
+    warn_period_s: 2.0
 
 /**/fusion_node:
   ros__parameters:
-    ego_id: ""                   # required, e.g. cav_0
-    mode: intermediate           # intermediate | late | early (match the encoders)
-    checkpoint: ""               # required (model; grid and head thresholds in late mode)
+    # ego agent, e.g. cav_0 [required]
+    ego_id: ""
+    # must match the encoders [intermediate | late | early]
+    mode: intermediate
+    # v2x_ahd/1 checkpoint, required in every mode (model; grid and head thresholds in late mode)
+    # [required]
+    checkpoint: ""
+    # torch device: auto (CUDA when available) | cpu | cuda | cuda:N
     device: auto
+    # torch CPU threads (0: torch default) [0..256]
     threads: 1
-    agents: [""]                 # expected agents; [""] or [] = discover /<agent>/<suffix> topics
+    # expected agents (ego included or not); empty = accept every agent whose topic is discovered
+    agents: [""]
+    # topic discovery period [0.001..3600]
     discovery_period_s: 1.0
-    wait_s: 0.05                 # wait this long after the ego's own input for the others
-    max_age_s: 0.15              # others' stamps further than this from the ego sweep: stale
-    comm_range: 70.0             # m, planar distance between sensors
-    max_agents: 5                # ego included; the nearest are kept
+    # wait this long after the ego's own input for the others [0..60; changeable at run time]
+    wait_s: 0.05
+    # others' stamps further than this from the ego sweep are stale [0..60; changeable at run
+    # time]
+    max_age_s: 0.15
+    # m, planar distance between the sensor poses [0..10000; changeable at run time]
+    comm_range: 70.0
+    # ego included; the nearest are kept [1..64; changeable at run time]
+    max_agents: 5
+    # stamps further ahead of the node clock are dropped (< 0 disables) [-1..3600; changeable at
+    # run time]
     future_tolerance_s: 0.5
-    ego_sensor_height: 1.8       # early/late modes (intermediate reads it from the ego feature)
-    detections_topic: ""         # default /<ego>/detections
-    markers_topic: ""            # default /<ego>/markers
+    # late / early modes (intermediate reads it from the ego's feature) [0..100]
+    ego_sensor_height: 1.8
+    # output (empty: /<ego>/detections)
+    detections_topic: ""
+    # output (empty: /<ego>/markers)
+    markers_topic: ""
+    # lifetime of every marker, counted from its stamp in the viewer's clock (bag time under
+    # --clock) [0..3600; changeable at run time]
     marker_lifetime_s: 0.3
+    # subscription depth [1..10000]
     qos_depth: 10
+    # timer that fires frames whose window has passed [0.001..3600]
     poll_period_s: 0.01
+    # /diagnostics period [0.001..3600]
     diagnostics_period_s: 1.0
+    # warning throttle: one warning per drop reason per period [0..3600]
     warn_period_s: 2.0

@@ -1,7 +1,9 @@
 """ROS 2 nodes: thin adapters between topics and the core objects of ``v2x_ahd_ros.runtime``.
 
-Shared here: parameter declaration from a defaults table, stamp conversion, diagnostics messages,
-QoS profiles, and the ``main()`` wrapper (spin, clean shutdown on Ctrl-C / external shutdown).
+Shared here: parameter declaration from the schema (``runtime/params.py``: one
+``ParameterDescriptor`` per parameter, run-time changes of the changeable ones), stamp
+conversion, diagnostics messages, QoS profiles, and the ``main()`` wrapper (spin, clean shutdown
+on Ctrl-C / external shutdown; lifecycle nodes too).
 """
 
 from __future__ import annotations
@@ -14,7 +16,17 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.exceptions import ParameterUninitializedException
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
+from rclpy.exceptions import (
+    InvalidParameterTypeException,
+    InvalidParameterValueException,
+    ParameterUninitializedException,
+)
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -22,8 +34,102 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
 
-__all__ = ["declare_params", "diagnostic_array", "guarded", "now_ns", "reliable_qos",
-           "run_node", "sensor_qos", "stamp_ns"]
+__all__ = ["declare_params", "declare_schema", "descriptor_of", "diagnostic_array", "guarded",
+           "now_ns", "reliable_qos", "run_node", "sensor_qos", "stamp_ns", "watch_params"]
+
+_ROS_TYPES = {"bool": Parameter.Type.BOOL, "integer": Parameter.Type.INTEGER,
+              "double": Parameter.Type.DOUBLE, "string": Parameter.Type.STRING,
+              "string_array": Parameter.Type.STRING_ARRAY}
+
+
+def descriptor_of(spec: Any) -> ParameterDescriptor:
+    """A ``runtime.params.ParamSpec`` -> ``ParameterDescriptor`` (type, description,
+    read-only, range, allowed values as ``additional_constraints``)."""
+    d = ParameterDescriptor(name=spec.name, type=_ROS_TYPES[spec.type].value,
+                            description=spec.description.replace("`", ""),
+                            read_only=bool(spec.read_only))
+    if spec.range is not None:
+        lo, hi = spec.range
+        if spec.type == "integer":
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+        elif spec.type == "double":
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi),
+                                                         step=0.0)]
+    if spec.choices:
+        d.additional_constraints = "one of: " + ", ".join(spec.choices)
+    return d
+
+
+def declare_schema(node: Node, cls: type) -> Any:
+    """Declare every parameter of a schema dataclass (``runtime/params.py``) with its
+    descriptor; returns an instance of ``cls`` holding the values (overrides applied).
+
+    Every bad value (type, range, allowed values) is collected and raised as one ValueError
+    naming them all, so a node refuses to start with a clear message instead of a traceback.
+    """
+    from v2x_ahd_ros.runtime.params import check_value, schema
+
+    values: dict[str, Any] = {}
+    errors: list[str] = []
+    for spec in schema(cls):
+        desc = descriptor_of(spec)
+        try:
+            if spec.type == "string_array":
+                # An empty list has no type to infer: declare typed; unset means the default.
+                node.declare_parameter(spec.name, Parameter.Type.STRING_ARRAY, desc)
+                try:
+                    v = node.get_parameter(spec.name).value
+                except ParameterUninitializedException:
+                    v = None
+                # rcl cannot load an empty YAML list, so files write [""]: "" means empty.
+                value: Any = [x for x in (v if v is not None else spec.default) if x]
+            else:
+                value = node.declare_parameter(spec.name, spec.default, desc).value
+        except InvalidParameterTypeException as exc:
+            hint = " (write doubles with a decimal point)" if spec.type == "double" else ""
+            errors.append(f"{spec.name}: {exc}{hint}")
+            continue
+        except InvalidParameterValueException as exc:
+            errors.append(f"{spec.name}: {exc}")
+            continue
+        err = check_value(spec, value)
+        if err:
+            errors.append(err)
+        values[spec.name] = value
+    if errors:
+        raise ValueError("bad parameters: " + "; ".join(errors))
+    return cls(**values)
+
+
+def watch_params(node: Node, cls: type, values: Any,
+                 apply: Callable[[str, Any], None] | None = None) -> None:
+    """Run-time changes: rclpy itself refuses read-only parameters, wrong types and values out
+    of range (descriptors); here the allowed values are checked too, then each accepted change
+    is written to ``values`` (the schema instance) and handed to ``apply(name, value)``."""
+    from v2x_ahd_ros.runtime.params import check_value, schema
+
+    specs = {s.name: s for s in schema(cls)}
+
+    def on_set(params: list[Parameter]) -> SetParametersResult:
+        for p in params:
+            spec = specs.get(p.name)
+            if spec is None:
+                continue
+            err = check_value(spec, p.value)
+            if err:
+                return SetParametersResult(successful=False, reason=err)
+        return SetParametersResult(successful=True)
+
+    def post_set(params: list[Parameter]) -> None:
+        for p in params:
+            if p.name in specs:
+                setattr(values, p.name, p.value)
+                if apply is not None:
+                    apply(p.name, p.value)
+                node.get_logger().info(f"parameter {p.name} set to {p.value!r}")
+
+    node.add_on_set_parameters_callback(on_set)
+    node.add_post_set_parameters_callback(post_set)
 
 
 def declare_params(node: Node, defaults: dict[str, Any]) -> dict[str, Any]:
