@@ -111,8 +111,9 @@
     detections_topic: ""
     # output (empty: /<ego>/markers)
     markers_topic: ""
-    # lifetime of every marker, counted from its stamp in the viewer's clock (bag time under
-    # --clock) [0..3600; changeable at run time]
+    # lifetime of every marker, on the viewer's clock from its arrival (bag time when played from
+    # a bag); cover the sweep period (the demo uses 3 periods) [0.001..3600; changeable at run
+    # time]
     marker_lifetime_s: 0.3
     # subscription depth [1..10000]
     qos_depth: 10

@@ -179,9 +179,10 @@ class FusionNodeParams:
                                           range=(0.0, 100.0))
     detections_topic: str = param("", "output (empty: `/<ego>/detections`)")
     markers_topic: str = param("", "output (empty: `/<ego>/markers`)")
-    marker_lifetime_s: float = param(0.3, "lifetime of every marker, counted from its stamp in "
-                                          "the viewer's clock (bag time under `--clock`)",
-                                     read_only=False, range=(0.0, 3600.0))
+    marker_lifetime_s: float = param(0.3, "lifetime of every marker, on the viewer's clock from "
+                                          "its arrival (bag time when played from a bag); cover "
+                                          "the sweep period (the demo uses 3 periods)",
+                                     read_only=False, range=(0.001, 3600.0))
     qos_depth: int = param(10, "subscription depth", range=_DEPTH)
     poll_period_s: float = param(0.01, "timer that fires frames whose window has passed",
                                  range=_PERIOD)
