@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from v2x_ahd_ros.config import Config, ConfigError, config_from_dict, load_config
+from v2x_ahd_ros.model.fusion import fusion_config_class
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,8 +39,13 @@ def test_compact_inherits_from_paper(tmp_path):
     child = tmp_path / "child.yaml"
     child.write_text(f"base: {ROOT / 'config/compact.yaml'}\nfusion:\n  method: max\n")
     c = load_config(child)
-    assert c.fusion.method == "max" and c.fusion.dim == compact.fusion.dim
-    assert c.grid == compact.grid
+    # Another method starts from its own defaults: msa's dim/heads do not leak into max.
+    assert c.fusion.method == "max" and c.fusion.params == fusion_config_class("max")()
+    assert c.grid == compact.grid and c.student == compact.student
+    # Same method: the child's key overrides, the base's other keys stay.
+    child.write_text(f"base: {ROOT / 'config/compact.yaml'}\nfusion:\n  heads: 4\n")
+    c = load_config(child)
+    assert (c.fusion.method, c.fusion.heads, c.fusion.dim) == ("msa", 4, compact.fusion.dim)
 
 
 def test_round_trip_through_plain_dict():

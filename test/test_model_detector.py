@@ -14,6 +14,7 @@ from v2x_ahd_ros.config import Config, load_config
 from v2x_ahd_ros.data.dataset import collate
 from v2x_ahd_ros.data.view import CoopSample
 from v2x_ahd_ros.model.detector import V2XAHD, Detections
+from v2x_ahd_ros.model.fusion import FusionInput
 from v2x_ahd_ros.model.inference import boxes_to_ego, detect_batch
 from v2x_ahd_ros.model.params import main as params_main
 from v2x_ahd_ros.model.params import parameter_report
@@ -81,7 +82,8 @@ def test_shapes_at_every_stage(which):
         assert wire.shape == (n, c // cfg.compression.ratio, h, w) and wire.dtype == torch.float32
         dec = model.compressor.decompress(wire.half())                # what the node sends
         assert dec.shape == (n, c, h, w) and dec.dtype == torch.float32
-        fused = model.fusion(dec, batch.record_len, batch.T_ego_agent, cfg.grid, model.stride)
+        fused = model.fusion(FusionInput.build(dec, batch.record_len, batch.T_ego_agent,
+                                               cfg.grid, model.stride, batch.agent_types))
         assert fused.shape == (bsz, cfg.fusion.dim, h, w)
         out = model.decode_fuse_detect(wire, batch.record_len, batch.T_ego_agent)
         assert out.cls.shape == (bsz, 2, h, w) and out.reg.shape == (bsz, 14, h, w)

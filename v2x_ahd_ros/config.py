@@ -12,6 +12,7 @@ import dataclasses
 import math
 import types
 import typing
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -126,33 +127,83 @@ class CompressionConfig:
         _choice(self, "wire_dtype", ("float16", "float32"))
 
 
+# Keys that FusionConfig once had and nothing read (the live ones are DataConfig's and the fusion
+# node's): dropped with a warning, so checkpoints that stored them keep loading.
+_DEAD_FUSION_KEYS = ("comm_range", "max_agents")
+
+
+def _fusion_config_class(method: str) -> type:
+    # The registry lives with the torch modules; import it only when a fusion config is built.
+    from .model.fusion import fusion_config_class
+
+    return fusion_config_class(method)
+
+
 @dataclass(frozen=True)
 class FusionConfig:
-    """Fusion module (a registry name, see model/fusion). MSA: Linear C->dim, ``heads``-head
-    attention over the agents of each BEV cell, Linear dim->dim (paper Table 1: 384->256, 3 heads).
-
-    256 is not divisible by 3 heads: each head gets ``head_dim`` channels (0 = round(dim/heads),
-    i.e. 85 for the paper), the concatenated heads (3 x 85 = 255) are projected back to ``dim``
-    by the output projection W_o, so the module's input and output widths stay as in the paper.
+    """Fusion module: a registry name (model/fusion) + ``params``, an instance of that method's
+    own frozen config dataclass (its defaults when None). In YAML the section stays flat:
+    ``method`` plus the method's fields (``fusion: {method: msa, dim: 256, heads: 3}``).
+    The method's fields also read as attributes (``cfg.fusion.dim`` = ``cfg.fusion.params.dim``).
     """
 
     method: str = "msa"
-    dim: int = 256
-    heads: int = 3
-    head_dim: int = 0
-    comm_range: float = 70.0
-    max_agents: int = 5
+    params: Any = None
 
     def __post_init__(self) -> None:
-        _positive(self, ("dim", "heads", "comm_range", "max_agents"))
-        if self.head_dim < 0:
-            raise ConfigError(f"head_dim: must be >= 0 (0 = round(dim/heads)), got {self.head_dim}")
-        if not self.method:
+        if not self.method or not isinstance(self.method, str):
             raise ConfigError("method: must name a registered fusion method")
+        cls = _fusion_config_class(self.method)
+        if self.params is None:
+            object.__setattr__(self, "params", cls())
+        elif not isinstance(self.params, cls):
+            raise ConfigError(f"params: fusion method {self.method!r} takes a {cls.__name__}, "
+                              f"got {type(self.params).__name__}")
 
-    @property
-    def resolved_head_dim(self) -> int:
-        return self.head_dim or max(1, round(self.dim / self.heads))
+    def __getattr__(self, name: str) -> Any:
+        # Only reached for names that are not fields: read the method's own settings.
+        if name.startswith("__") or name == "params":
+            raise AttributeError(name)
+        try:
+            return getattr(self.__dict__["params"], name)
+        except (KeyError, AttributeError):
+            raise AttributeError(f"fusion method {self.method!r} has no setting {name!r}") from None
+
+    @classmethod
+    def of(cls, method: str = "msa", **fields: Any) -> FusionConfig:
+        """``FusionConfig.of("msa", dim=16, heads=3)``: checked like the YAML section."""
+        return cls.from_flat({"method": method, **fields})
+
+    @classmethod
+    def from_flat(cls, values: dict[str, Any], prefix: str = "fusion") -> FusionConfig:
+        """The flat YAML/checkpoint section -> FusionConfig; unknown keys name the method and its
+        valid keys; dead keys (``comm_range``, ``max_agents``) are dropped with a warning."""
+        if not isinstance(values, dict):
+            raise ConfigError(f"{prefix}: expected a mapping, got {type(values).__name__}")
+        values = dict(values)
+        method = values.pop("method", cls.method)
+        if not isinstance(method, str) or not method:
+            raise ConfigError(f"{prefix}.method: must name a registered fusion method")
+        for dead in _DEAD_FUSION_KEYS:
+            if dead in values:
+                values.pop(dead)
+                warnings.warn(f"{prefix}.{dead} is not a fusion setting any more (ignored; "
+                              f"data.{dead} and the fusion node's parameter are the live ones)",
+                              stacklevel=3)
+        try:
+            params_cls = _fusion_config_class(method)
+        except ConfigError as exc:
+            raise ConfigError(str(exc).replace("fusion.", f"{prefix}.", 1)) from None
+        names = sorted(f.name for f in dataclasses.fields(params_cls))
+        unknown = sorted(set(values) - set(names))
+        if unknown:
+            raise ConfigError(
+                f"unknown config key {prefix}.{unknown[0]} for fusion method {method!r} "
+                f"(valid keys here: {', '.join(['method', *names])})")
+        return cls(method, _build(params_cls, values, prefix))
+
+    def to_flat(self) -> dict[str, Any]:
+        return {"method": self.method, **_to_plain(dataclasses.asdict(self.params))}
 
 
 @dataclass(frozen=True)
@@ -313,7 +364,9 @@ class Config:
         return self.grid.feature_shape(self.student.neck_stride)
 
     def to_dict(self) -> dict[str, Any]:
-        return _to_plain(dataclasses.asdict(self))
+        out = _to_plain(dataclasses.asdict(self))
+        out["fusion"] = self.fusion.to_flat()      # flat, as in the YAML
+        return out
 
 
 def _positive(obj: Any, names: tuple[str, ...]) -> None:
@@ -389,7 +442,9 @@ def _build(cls: type, values: dict[str, Any], prefix: str) -> Any:
     for name in names:
         key = f"{prefix}.{name}" if prefix else name
         if name in values:
-            if dataclasses.is_dataclass(hints[name]) and isinstance(values[name], dict):
+            if hints[name] is FusionConfig:
+                kwargs[name] = FusionConfig.from_flat(values[name], key)
+            elif dataclasses.is_dataclass(hints[name]) and isinstance(values[name], dict):
                 merged = _merge(_to_plain(dataclasses.asdict(getattr(default, name))), values[name])
                 kwargs[name] = _build(hints[name], merged, key)
             else:
@@ -406,7 +461,10 @@ def _build(cls: type, values: dict[str, Any], prefix: str) -> Any:
 def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for k, v in override.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
+        if (isinstance(v, dict) and isinstance(out.get(k), dict)
+                and v.get("method", out[k].get("method")) != out[k].get("method")):
+            out[k] = v      # another method: the base's settings belong to the old one
+        elif isinstance(v, dict) and isinstance(out.get(k), dict):
             out[k] = _merge(out[k], v)
         else:
             out[k] = v
@@ -444,5 +502,7 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Co
         parts = dotted.split(".")
         for p in parts[:-1]:
             node = node.setdefault(p, {})
+        if parts[-1] == "method" and node.get("method", value) != value:
+            node.clear()    # another method: the old method's settings do not apply
         node[parts[-1]] = value
     return config_from_dict(data)

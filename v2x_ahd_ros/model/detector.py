@@ -1,9 +1,11 @@
 """V2X-AHD: student encoder + compression + pose warp + fusion + head, and the teacher.
 
-Run-time split (what the ROS nodes call):
-    encode(points, n_agents)                       on each agent: BEV feature -> wire tensor
-    decode_fuse_detect(compressed, record_len, T)  on the ego: decompress, warp, fuse, head
-    predict(head_out)                              decode + post-process -> Detections per sample
+Run-time stages (declared here, executed only by :func:`model.stages.run_stages`):
+    agent_stages(n)  pillars -> encoder -> compress [-> select]   points -> AgentState (wire)
+    ego_stages()     decode -> warp -> fuse -> head -> postprocess EgoInput -> [Detections]
+                     (``warp`` is part of ``fuse`` for a method that overrides ``forward``)
+    early_stages(b)  early_encoder -> early_head -> postprocess   fused points -> [Detections]
+``encode`` / ``decode_fuse_detect`` / ``detect_early`` / ``predict`` run prefixes of these.
 Training (``forward_train``): the student sees every agent's own cloud, the teacher the
 early-fused cloud of each ego; L = lambda_det * (L_det student + L_det teacher) + lambda_kd * L_KD,
 with L_KD between the teacher's neck feature and the ego's own (uncompressed) student feature.
@@ -22,15 +24,23 @@ from .anchors import make_anchors
 from .compression import Compressor, wire_dtype
 from .distill import kd_loss, region_mask
 from .encoder import build_encoder
-from .fusion import build_fusion
+from .fusion import FusionBase, FusionInput, build_fusion, fused_map
 from .head import AnchorHead, Detections, HeadOutput, empty_detections
 from .losses import detection_loss
+from .pillars import Pillars
+from .postprocess import postprocess
+from .stages import AgentState, EgoInput, Stage, Warped, run_stages
 from .targets import Targets, apply_direction, assign_targets, decode_boxes
 
 if TYPE_CHECKING:
     from ..data.dataset import CoopBatch
 
-__all__ = ["Detections", "HeadOutput", "TrainOutput", "V2XAHD"]
+__all__ = ["AGENT_STAGES", "EARLY_STAGES", "EGO_STAGES", "Detections", "HeadOutput",
+           "TrainOutput", "V2XAHD"]
+
+AGENT_STAGES = ("pillars", "encoder", "compress", "select")
+EGO_STAGES = ("decode", "warp", "fuse", "head", "postprocess")
+EARLY_STAGES = ("early_encoder", "early_head", "postprocess")
 
 
 @dataclass
@@ -68,27 +78,109 @@ class V2XAHD(nn.Module):
         anchors = make_anchors(cfg.grid, self.stride, cfg.anchors).view(-1, 7)
         self.register_buffer("anchors", anchors, persistent=False)
 
-    # ------------------------------------------------------------------ run-time split
+    # ------------------------------------------------------------------ run-time stages
+    @property
+    def wire_channels(self) -> int:
+        return int(self.compressor.wire_channels)
+
+    @property
+    def wire_shape(self) -> tuple[int, int, int]:
+        """(C/ratio, H, W) of one agent's wire map: from the config, no probe run."""
+        return (self.wire_channels, *self.grid.feature_shape(self.stride))
+
+    @property
+    def shares_selectively(self) -> bool:
+        """True when the fusion method selects the cells an agent shares (``agent_select``)."""
+        return callable(getattr(self.fusion, "agent_select", None))
+
+    def _pillars(self, points: Tensor, n_agents: int) -> Pillars:
+        return self.student.pillarize(points.to(self.anchors.device), n_agents)
+
+    def _encoder(self, p: Pillars) -> Tensor:
+        enc = self.student
+        return enc.neck(enc.backbone(enc.backbone_input(p, enc.pfn(p)))).contiguous()
+
+    def _compress(self, feature: Tensor) -> AgentState:
+        return AgentState(feature=feature, wire=self.compressor.compress(feature))
+
+    def _select(self, st: AgentState) -> AgentState:
+        """The fusion method's agent-side choice of shared cells; unshared wire cells are 0."""
+        _, shared = self.fusion.agent_select(st.feature)
+        shared = shared.to(torch.bool)
+        return AgentState(st.feature, st.wire * shared.to(st.wire.dtype), shared)
+
+    def agent_stages(self, n_agents: int) -> list[Stage]:
+        """(N, 5) [agent index, x, y, z, i] height-normalized -> AgentState of n_agents."""
+        stages = [Stage("pillars", lambda pts: self._pillars(pts, n_agents)),
+                  Stage("encoder", self._encoder), Stage("compress", self._compress)]
+        if self.shares_selectively:
+            stages.append(Stage("select", self._select))
+        return stages
+
+    def fusion_input(self, inp: EgoInput, feature: Tensor) -> FusionInput:
+        return FusionInput.build(feature, inp.record_len, inp.T_ego_agent, self.grid,
+                                 self.stride, inp.agent_types, inp.time_delay)
+
+    def _decode_stage(self, inp: EgoInput) -> FusionInput:
+        feature = self.compressor.decompress(inp.wire.to(self.anchors.device, torch.float32))
+        return self.fusion_input(inp, feature)
+
+    def _fuse_warped(self, w: Warped) -> Tensor:
+        return self.fusion.fuse(w.x, w.mask)
+
+    def _fuse_whole(self, inp: FusionInput) -> Tensor:
+        return fused_map(self.fusion(inp))[0]
+
+    @property
+    def splits_warp(self) -> bool:
+        """The method uses the shared warp + ``fuse`` (no own ``forward``): warp is a stage."""
+        return type(self.fusion).forward is FusionBase.forward
+
+    def ego_stages(self, *, with_postprocess: bool = True) -> list[Stage]:
+        """EgoInput -> list[Detections] (or HeadOutput without post-processing)."""
+        if self.splits_warp:
+            stages = [Stage("decode", self._decode_stage),
+                      Stage("warp", lambda fi: Warped(*self.fusion.warp_and_regroup(fi))),
+                      Stage("fuse", self._fuse_warped)]
+        else:
+            stages = [Stage("decode", self._decode_stage), Stage("fuse", self._fuse_whole)]
+        stages.append(Stage("head", self.head))
+        if with_postprocess:
+            stages.append(Stage("postprocess", self.predict))
+        return stages
+
+    def _early_encoder(self, pts_bsz: tuple[Tensor, int]) -> Tensor:
+        if not self.has_teacher:
+            raise RuntimeError("detect_early: this model was built/loaded without its teacher")
+        pts, bsz = pts_bsz
+        return self.teacher(pts.to(self.anchors.device), bsz).feature
+
+    def early_stages(self, *, with_postprocess: bool = True) -> list[Stage]:
+        """(fused points (Q, 5), batch size) -> list[Detections]: the teacher (early fusion)."""
+        stages = [Stage("early_encoder", self._early_encoder),
+                  Stage("early_head", self.teacher_head if self.has_teacher else self._no_head)]
+        if with_postprocess:
+            stages.append(Stage("postprocess", self.predict))
+        return stages
+
+    def _no_head(self, x: Tensor) -> HeadOutput:  # pragma: no cover - guarded by the encoder
+        raise RuntimeError("detect_early: this model was built/loaded without its teacher")
+
+    # Conveniences over the stages (same executor, no timings).
     def encode(self, points: Tensor, n_agents: int) -> Tensor:
         """(N, 5) [agent index, x, y, z, i] -> (n_agents, C/ratio, H, W) float32 wire tensor."""
-        feature = self.student(points, n_agents).feature
-        return self.compressor.compress(feature)
+        return run_stages(self.agent_stages(n_agents), points).wire
 
-    def decode_fuse_detect(self, compressed: Tensor, record_len: Tensor,
-                           T_ego_agent: Tensor) -> HeadOutput:
+    def decode_fuse_detect(self, compressed: Tensor, record_len: Tensor, T_ego_agent: Tensor,
+                           agent_types: Tensor | None = None,
+                           time_delay: Tensor | None = None) -> HeadOutput:
         """Wire tensors of all agents (ego first per sample) -> head maps of each ego."""
-        dev = self.anchors.device
-        feature = self.compressor.decompress(compressed.to(dev))
-        fused = self.fusion(feature, record_len.to(dev), T_ego_agent.to(dev, torch.float32),
-                            self.grid, self.stride)
-        return self.head(fused)
+        inp = EgoInput(compressed, record_len, T_ego_agent, agent_types, time_delay)
+        return run_stages(self.ego_stages(with_postprocess=False), inp)
 
     def detect_early(self, fused_points: Tensor, batch_size: int) -> HeadOutput:
         """Early fusion: the teacher encoder + teacher head on the fused cloud of each sample."""
-        if not self.has_teacher:
-            raise RuntimeError("detect_early: this model was built/loaded without its teacher")
-        enc = self.teacher(fused_points.to(self.anchors.device), batch_size)
-        return self.teacher_head(enc.feature)
+        return run_stages(self.early_stages(with_postprocess=False), (fused_points, batch_size))
 
     def decode(self, head_out: HeadOutput) -> tuple[Tensor, Tensor]:
         """All anchors decoded: boxes (B, M, 7) with direction-corrected yaw, scores (B, M)."""
@@ -102,8 +194,6 @@ class V2XAHD(nn.Module):
     @torch.no_grad()
     def predict(self, head_out: HeadOutput) -> list[Detections]:
         """Decode + post-process (score filter, extent filter, rotated NMS) per sample."""
-        from ..eval.postprocess import postprocess
-
         boxes, scores = self.decode(head_out)
         out = []
         for b in range(boxes.shape[0]):
@@ -148,12 +238,18 @@ class V2XAHD(nn.Module):
         n_agents = int(record_len.sum())
         bsz = int(record_len.numel())
         s_out = self.student(batch.points.to(dev), n_agents)
-        wire = self.compressor.compress(s_out.feature)
+        state = self._compress(s_out.feature)
+        if self.shares_selectively:
+            state = self._select(state)          # training sees what the agents would share
+        wire = state.wire
         # Round-trip through the wire dtype so training sees the quantization the message applies.
         wire = wire + (wire.to(wire_dtype(cfg.compression)).to(wire.dtype) - wire).detach()
-        feature = self.compressor.decompress(wire)
-        fused = self.fusion(feature, record_len, batch.T_ego_agent.to(dev, torch.float32),
-                            self.grid, self.stride)
+        agent_types = getattr(batch, "agent_types", None)
+        # Training has no latency (time_delay 0) unless a simulator adds it to the batch.
+        inp = self.fusion_input(EgoInput(wire, record_len, batch.T_ego_agent, agent_types,
+                                         getattr(batch, "time_delay", None)),
+                                self.compressor.decompress(wire))
+        fused, aux = fused_map(self.fusion(inp))
         head_out = self.head(fused)
         targets = self.targets(list(batch.gt_boxes))
         losses: dict[str, Tensor] = {}
@@ -180,6 +276,9 @@ class V2XAHD(nn.Module):
         losses["det"] = det
         losses["kd"] = kd
         total = cfg.loss.lambda_det * det + cfg.loss.lambda_kd * kd
+        for name, value in aux.items():        # the fusion method's own losses, weight 1.0
+            losses[f"fusion_{name}"] = value
+            total = total + value
         return TrainOutput(total=total, losses=losses, num_pos=int(targets.num_pos.sum()))
 
     def forward(self, batch: CoopBatch) -> TrainOutput:  # DDP calls forward()

@@ -9,7 +9,7 @@ from . import register_fusion
 from .base import FusionBase
 
 
-@register_fusion("max")
+@register_fusion("max", aliases=("fcooper",))
 class MaxFusion(FusionBase):
     def fuse(self, x: Tensor, mask: Tensor) -> Tensor:
         # Masked agents (absent, or outside their view) never win; the ego is always valid.

@@ -8,23 +8,47 @@ only the ego's query is computed: identical to full self-attention read at the e
 masked; the ego's own key is always valid, so every softmax has support.
 
 Paper: 384 -> 256, 3 heads. 256 is not divisible by 3: each head has round(256/3) = 85 channels
-(``FusionConfig.head_dim`` overrides), the concatenation (255) goes back to 256 through W_o.
+(``MSAConfig.head_dim`` overrides), the concatenation (255) goes back to 256 through W_o.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 from torch import Tensor, nn
 
-from ...config import FusionConfig
+from ...config import ConfigError
 from . import register_fusion
 from .base import FusionBase
 
 
-@register_fusion("msa")
+@dataclass(frozen=True)
+class MSAConfig:
+    """Linear C->dim, ``heads``-head attention over the agents of each BEV cell, Linear dim->dim
+    (paper Table 1: 384->256, 3 heads). ``head_dim`` 0 = round(dim/heads) (85 for the paper); the
+    concatenated heads (3 x 85 = 255) go back to ``dim`` through W_o."""
+
+    dim: int = 256
+    heads: int = 3
+    head_dim: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("dim", "heads"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not value > 0:
+                raise ConfigError(f"{name}: must be positive, got {value!r}")
+        if self.head_dim < 0:
+            raise ConfigError(f"head_dim: must be >= 0 (0 = round(dim/heads)), got {self.head_dim}")
+
+    @property
+    def resolved_head_dim(self) -> int:
+        return self.head_dim or max(1, round(self.dim / self.heads))
+
+
+@register_fusion("msa", config=MSAConfig)
 class MSAFusion(FusionBase):
-    def __init__(self, in_channels: int, cfg: FusionConfig) -> None:
+    def __init__(self, in_channels: int, cfg: MSAConfig) -> None:
         super().__init__(in_channels, cfg)
         self.heads = cfg.heads
         self.head_dim = cfg.resolved_head_dim
