@@ -10,9 +10,9 @@ import torch
 from shapely.geometry import Polygon
 
 from v2x_ahd_ros.config import GridSpec, HeadConfig
-from v2x_ahd_ros.eval.iou import box_corners_3d, box_corners_bev, pairwise_iou
-from v2x_ahd_ros.eval.nms import nms_rotated, nms_rotated_torch
-from v2x_ahd_ros.eval.postprocess import postprocess
+from v2x_ahd_ros.model.iou import box_corners_3d, box_corners_bev, pairwise_iou
+from v2x_ahd_ros.model.nms import nms_rotated, nms_rotated_torch
+from v2x_ahd_ros.model.postprocess import postprocess
 
 
 def _poly(box) -> Polygon:

@@ -13,9 +13,10 @@ import torch
 from v2x_ahd_ros.config import Config, load_config
 from v2x_ahd_ros.data.dataset import collate
 from v2x_ahd_ros.data.view import CoopSample
+from v2x_ahd_ros.geometry import transform_boxes
 from v2x_ahd_ros.model.detector import V2XAHD, Detections
 from v2x_ahd_ros.model.fusion import FusionInput
-from v2x_ahd_ros.model.inference import boxes_to_ego, detect_batch
+from v2x_ahd_ros.model.inference import detect_batch
 from v2x_ahd_ros.model.params import main as params_main
 from v2x_ahd_ros.model.params import parameter_report
 
@@ -114,8 +115,8 @@ def test_inference_modes_and_late_fusion_frames():
     with pytest.raises(ValueError, match="mode"):
         detect_batch(model, batch, "mid")
     # Late fusion moves boxes with the agent's planar pose.
-    b = torch.tensor([[1.0, 0.0, -1.0, 4.0, 2.0, 1.5, 0.0]])
-    moved = boxes_to_ego(b, torch.from_numpy(se2(10.0, 5.0, np.pi / 2)).float())
+    b = np.array([[1.0, 0.0, -1.0, 4.0, 2.0, 1.5, 0.0]])
+    moved = transform_boxes(se2(10.0, 5.0, np.pi / 2), b)
     assert moved[0, [0, 1, 2, 6]].tolist() == pytest.approx([10.0, 6.0, -1.0, np.pi / 2], abs=1e-5)
 
 

@@ -12,9 +12,9 @@ from test_model_detector import se2, tiny_config
 
 from v2x_ahd_ros.data.dataset import collate
 from v2x_ahd_ros.data.view import CoopSample
-from v2x_ahd_ros.eval.iou import pairwise_iou
 from v2x_ahd_ros.model.detector import V2XAHD
 from v2x_ahd_ros.model.inference import detect_batch
+from v2x_ahd_ros.model.iou import pairwise_iou
 
 
 def box_surface_points(box: np.ndarray, rng: np.random.Generator, n: int = 150) -> np.ndarray:

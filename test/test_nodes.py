@@ -9,7 +9,6 @@ import time
 
 import numpy as np
 import pytest
-import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, TransformStamped
 from sensor_msgs.msg import PointCloud2
@@ -19,12 +18,10 @@ from vision_msgs.msg import Detection3DArray
 from visualization_msgs.msg import MarkerArray
 
 from v2x_ahd_ros.bag.detections import detections_to_boxes
-from v2x_ahd_ros.data.dataset import collate
 from v2x_ahd_ros.data.view import build_sample
-from v2x_ahd_ros.features import wire_roundtrip
 from v2x_ahd_ros.geometry import set_transform
 from v2x_ahd_ros.model.checkpoint import load_checkpoint
-from v2x_ahd_ros.model.inference import boxes_to_ego, predict_samples
+from v2x_ahd_ros.model.inference import predict_samples
 from v2x_ahd_ros.nodes import reliable_qos, sensor_qos
 from v2x_ahd_ros.nodes.testing import (
     NodeProcess,
@@ -44,39 +41,15 @@ def _domain(offset: int) -> int:
 
 
 def offline(ck, frame, infos, mode, ego="cav_0"):
-    """The offline path on the same frame -> boxes in the true ego frame.
-
-    early: ``model.inference.predict_samples`` itself. intermediate / late: the same model calls
-    as ``detect_batch`` plus the codec's fp16 wire cast (``features.wire_roundtrip``), which the
-    live features carry; predict_samples does not apply that cast yet (requested), so it is
-    reproduced here call for call.
-    """
+    """The offline path on the same frame (the strategy's ``detect_batch``, through
+    ``model.inference.predict_samples``) -> boxes in the true ego frame."""
     model, cfg, _ = load_checkpoint(ck)
     s = build_sample(frame, infos, ego, cfg.grid)
-    b = collate([s])
-    with torch.inference_mode():
-        if mode == "early":
-            ((_, det),) = list(predict_samples(model, [s], mode="early"))
-            boxes, scores = det.boxes, det.scores
-        elif mode == "intermediate":
-            wire = model.encode(b.points, int(b.record_len.sum()))
-            wire = torch.from_numpy(wire_roundtrip(wire.numpy(), cfg.compression.wire_dtype))
-            det = model.predict(model.decode_fuse_detect(wire, b.record_len, b.T_ego_agent))[0]
-            boxes, scores = det.boxes, det.scores
-        else:   # late: each agent alone (its own wire-cast feature), to the ego frame, NMS
-            from v2x_ahd_ros.eval.postprocess import postprocess
-
-            n = int(b.record_len.sum())
-            wire = torch.from_numpy(wire_roundtrip(model.encode(b.points, n).numpy()))
-            per = model.predict(model.decode_fuse_detect(
-                wire, torch.ones(n, dtype=torch.long), torch.eye(4).expand(n, 4, 4)))
-            bx = torch.cat([boxes_to_ego(d.boxes, b.T_ego_agent[i]) for i, d in enumerate(per)])
-            sc = torch.cat([d.scores for d in per])
-            boxes, scores = postprocess(bx, sc, cfg.head, cfg.grid)
+    ((_, det),) = list(predict_samples(model, [s], mode=mode))
     shift = next(i.sensor_height for i in infos if i.name == ego) - cfg.grid.ref_sensor_height
-    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    boxes = det.boxes.numpy().astype(np.float64).reshape(-1, 7)
     boxes[:, 2] -= shift
-    return s, boxes, np.asarray(scores, np.float64)
+    return s, boxes, det.scores.numpy().astype(np.float64)
 
 
 class Rig:

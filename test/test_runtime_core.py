@@ -11,6 +11,7 @@ from v2x_ahd_ros.data.dataset import collate
 from v2x_ahd_ros.data.view import build_sample
 from v2x_ahd_ros.features import FeatureSpec, decode_feature, wire_roundtrip
 from v2x_ahd_ros.geometry import se2_to_matrix
+from v2x_ahd_ros.model.inference import detect_batch
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics, ThrottledLog
 from v2x_ahd_ros.runtime.encoder_core import EncoderCore, EncoderParams, PoseBuffer, subsample
 from v2x_ahd_ros.runtime.fusion_core import FusionCore, FusionParams
@@ -63,17 +64,10 @@ def _features(runner, frame, infos, stamp=T0):
 
 
 def _offline(runner, frame, infos, ego="cav_0", mode="intermediate"):
-    """The offline model path on the same frame: batched encode, the wire cast, fuse, predict."""
+    """The offline path on the same frame: the strategy's batched ``detect_batch`` (batched
+    encode, the wire cast, fuse / merge, predict)."""
     s = build_sample(frame, infos, ego, runner.cfg.grid)
-    b = collate([s])
-    m = runner.model
-    with torch.inference_mode():
-        if mode == "early":
-            det = m.predict(m.detect_early(b.fused_points, 1))[0]
-        else:
-            wire = m.encode(b.points, int(b.record_len.sum()))
-            wire = torch.from_numpy(wire_roundtrip(wire.numpy(), runner.wire_dtype))
-            det = m.predict(m.decode_fuse_detect(wire, b.record_len, b.T_ego_agent))[0]
+    det = detect_batch(runner.model, collate([s]), mode)[0]
     ego_h = next(i.sensor_height for i in infos if i.name == ego)
     shift = ego_h - runner.cfg.grid.ref_sensor_height
     boxes = det.boxes.numpy().astype(np.float64)
@@ -473,3 +467,100 @@ def test_repeated_stamp_of_a_waiting_cloud_is_counted(scene):
     assert dict(diag.drops) == {"repeated_stamp": 1} and "already waiting" in msgs[0]
     (o,) = enc.on_pose(T0, frame.poses["cav_1"], T0)
     assert o.n_points == len(cloud)                      # the newer copy was kept
+
+
+# -- strategies: live core == offline, for every strategy ------------------------------------
+def _live(runner, frame, infos, mode):
+    """Encoder cores of every agent + the fusion core of cav_0, all under ``mode``."""
+    diag, _ = _diag()
+    fus = FusionCore(FusionParams(ego_id="cav_0", mode=mode,
+                                  agents=tuple(i.name for i in infos)), runner, diag)
+    out = []
+    for info in infos:
+        enc = _encoder(runner, info, diag, mode=mode)
+        enc.on_pose(T0, frame.poses[info.name], T0)
+        (o,) = enc.on_cloud(frame.clouds[info.name], T0, T0)
+        if o.feature is not None:
+            out += fus.on_feature(o.feature, T0, topic_agent=info.name)
+        else:
+            if o.boxes is not None:
+                out += fus.on_detections(info.name, T0, o.boxes, o.scores, 100, T0)
+            else:
+                out += fus.on_points(info.name, T0, o.points, 100, T0)
+            out += fus.on_shared_pose(info.name, T0, o.T_map_sensor, T0)
+    out += fus.poll(T0 + 10 * 10**9)
+    return out, diag
+
+
+@pytest.mark.parametrize("mode", ["late", "none"])
+def test_live_strategy_equals_offline_strategy(runner, scene, mode):
+    frame, infos = scene
+    (o,), diag = _live(runner, frame, infos, mode)
+    s, boxes, scores = _offline(runner, frame, infos, mode=mode)
+    assert len(boxes) > 3
+    np.testing.assert_allclose(o.boxes, boxes, atol=1e-4)
+    np.testing.assert_allclose(o.scores, scores, atol=1e-4)
+    if mode == "none":
+        # The ego alone: the others' features are refused, counted under their reason.
+        assert o.agents == ["cav_0"] and diag.drops["ego_only"] == len(infos) - 1
+    else:
+        assert o.agents == s.agents and not diag.drops
+
+
+def test_none_differs_from_intermediate_when_others_see_more(runner, scene):
+    frame, infos = scene
+    _, b_none, _ = _offline(runner, frame, infos, mode="none")
+    _, b_int, _ = _offline(runner, frame, infos, mode="intermediate")
+    assert b_none.shape != b_int.shape or not np.allclose(b_none, b_int)
+
+
+def test_fusion_core_passes_agent_types_and_delays(runner, scene, feats, monkeypatch):
+    """Live: agent types from the feature messages, delays from the stamps (ego 0)."""
+    seen = {}
+    real = runner.fuse_detect
+
+    def spy(maps, T, h, timings=None, **kw):
+        seen.update(kw)
+        return real(maps, T, h, timings, **kw)
+
+    monkeypatch.setattr(runner, "fuse_detect", spy)
+    diag, _ = _diag()
+    fus = FusionCore(FusionParams(ego_id="cav_0", agents=("cav_0", "rsu_0"), max_age_s=0.2),
+                     runner, diag)
+    late_rsu = _fields_at(feats, "rsu_0", T0 - 40 * MS)
+    out = fus.on_feature(feats["cav_0"], T0) + fus.on_feature(late_rsu, T0, "rsu_0")
+    (o,) = out
+    assert o.agents == ["cav_0", "rsu_0"]
+    assert list(seen["agent_types"]) == [0, 1]
+    np.testing.assert_allclose(seen["time_delay"], [0.0, 0.04], atol=1e-9)
+
+
+def test_stage_timings_are_named_and_outputs_typed(runner, scene):
+    from v2x_ahd_ros.model.detector import AGENT_STAGES, EGO_STAGES
+    from v2x_ahd_ros.model.head import Detections, HeadOutput
+    from v2x_ahd_ros.model.pillars import Pillars
+    from v2x_ahd_ros.model.stages import AgentState, EgoInput, Timings, Warped, run_stages
+
+    frame, _ = scene
+    tm = Timings(cpu=True)
+    fmap = runner.encode(frame.clouds["cav_0"], 1.8, tm)
+    assert fmap.shape == runner.feature_shape               # from the config, no probe
+    runner.fuse_detect([wire_roundtrip(fmap), wire_roundtrip(fmap)],
+                       np.stack([np.eye(4), np.eye(4)]), 1.8, tm)
+    names = [k for k in tm.ms if not k.endswith("/cpu")]
+    assert names == [s for s in AGENT_STAGES + EGO_STAGES if s != "select"]
+    assert all(tm.ms[k] >= 0 and f"{k}/cpu" in tm.ms for k in names)
+    m = runner.model
+    trace: list = []
+    pts = torch.from_numpy(np.column_stack([np.zeros(len(frame.clouds["cav_0"]), np.float32),
+                                            frame.clouds["cav_0"]]))
+    with torch.inference_mode():
+        st = run_stages(m.agent_stages(1), pts, trace=trace)
+        run_stages(m.ego_stages(), EgoInput(st.wire, torch.tensor([1]), torch.eye(4)[None]),
+                   trace=trace)
+    kinds = dict(zip([n for n, _ in trace], [type(x) for _, x in trace], strict=True))
+    assert kinds["pillars"] is Pillars and kinds["encoder"] is torch.Tensor
+    assert kinds["compress"] is AgentState and kinds["warp"] is Warped
+    assert kinds["head"] is HeadOutput and kinds["postprocess"] is list
+    assert all(isinstance(d, Detections) for d in trace[-1][1])
+    assert st.wire.shape[1:] == m.wire_shape and runner.feature_stride == m.cfg.student.neck_stride

@@ -13,6 +13,9 @@ from ..model import iou as _iou
 _sys.modules.setdefault(__name__ + ".iou", _iou)
 iou = _iou
 
+from ..model.iou import box_corners_3d, box_corners_bev, paired_iou, pairwise_iou  # noqa: E402
+from ..model.nms import nms_rotated, nms_rotated_torch  # noqa: E402
+from ..model.postprocess import postprocess, postprocess_indices  # noqa: E402
 from .evaluator import (  # noqa: E402
     DEFAULT_THRESHOLDS,
     PEERS_GT_RANGE,
@@ -23,9 +26,6 @@ from .evaluator import (  # noqa: E402
     evaluate,
     select_gt,
 )
-from ..model.iou import box_corners_3d, box_corners_bev, paired_iou, pairwise_iou  # noqa: E402
-from ..model.nms import nms_rotated, nms_rotated_torch  # noqa: E402
-from ..model.postprocess import postprocess, postprocess_indices  # noqa: E402
 
 __all__ = [
     "DEFAULT_THRESHOLDS", "PEERS_GT_RANGE", "EvalReport", "FrameResult", "ThresholdResult",

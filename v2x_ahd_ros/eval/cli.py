@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from ..model.iou import box_corners_bev
+from ..strategy import available_strategies
 from .ap import SORT_MODES
 from .evaluator import (
     DEFAULT_THRESHOLDS,
@@ -36,7 +38,6 @@ from .evaluator import (
     evaluate,
     select_gt,
 )
-from .iou import box_corners_bev
 
 log = logging.getLogger("v2x_ahd_eval")
 
@@ -210,8 +211,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ego", action="append", default=None,
                    help="ego agent(s) (repeatable); default: every agent with detections "
                         "(--detections-bag) / every vehicle (--checkpoint)")
-    p.add_argument("--fusion-mode", default="intermediate",
-                   choices=("intermediate", "early", "late", "none"))
+    p.add_argument("--fusion-mode", default="intermediate", choices=available_strategies(),
+                   help="cooperation strategy (v2x_ahd_ros.strategy) of a --checkpoint run")
     p.add_argument("--iou-thresholds", type=float, nargs="+", default=list(DEFAULT_THRESHOLDS))
     p.add_argument("--iou-mode", choices=("bev", "3d"), default="bev",
                    help="bev: rotated footprint IoU (the peers'); 3d: volume IoU")

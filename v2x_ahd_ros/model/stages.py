@@ -28,9 +28,12 @@ class Stage(NamedTuple):
 
 @dataclass
 class Timings:
-    """Wall-clock milliseconds per stage name (summed over repeated calls in one record)."""
+    """Wall-clock milliseconds per stage name (summed over repeated calls in one record); with
+    ``cpu=True`` also the process CPU time (all torch threads) under ``<stage>/cpu``, which is
+    robust on a shared, loaded host."""
 
     ms: dict[str, float] = field(default_factory=dict)
+    cpu: bool = False
 
     def add(self, key: str, ms: float) -> None:
         self.ms[key] = self.ms.get(key, 0.0) + ms
@@ -77,10 +80,12 @@ def run_stages(stages: Sequence[Stage], x: Any, timings: Timings | None = None,
     for st in stages:
         if timings is not None:
             _sync(device)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             x = st.fn(x)
             _sync(device)
             timings.add(st.name, (time.perf_counter() - t0) * 1e3)
+            if timings.cpu:
+                timings.add(st.name + "/cpu", (time.process_time() - c0) * 1e3)
         else:
             x = st.fn(x)
         if trace is not None:

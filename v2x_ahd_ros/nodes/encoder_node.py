@@ -2,15 +2,17 @@
 
 Subscribes ``points_topic`` (PointCloud2, sensor-data QoS, keep last ``qos_depth``) and the pose
 (``pose_source: pose`` -> PoseStamped on ``pose_topic``; ``tf`` -> TFMessage on ``tf_topic``,
-``world_frame_id`` -> ``frame_id``). Publishes by ``mode``:
+``world_frame_id`` -> ``frame_id``). Publishes the payload of its cooperation strategy
+(``mode``; ``v2x_ahd_ros.strategy``: message type and topic suffix are the strategy's):
 
-* intermediate: ``/<agent>/feature`` (v2x_ahd_msgs/CooperativeFeature);
+* intermediate / none: ``/<agent>/feature`` (v2x_ahd_msgs/CooperativeFeature);
 * late: ``/<agent>/detections_local`` (vision_msgs/Detection3DArray, sensor frame) +
   ``/<agent>/shared_pose``;
 * early: ``/<agent>/shared_points`` (PointCloud2, sensor frame) + ``/<agent>/shared_pose``;
 
 plus ``~/processing_time_ms`` (std_msgs/Float64) and ``/diagnostics`` (drop counters).
-All the logic is in :class:`v2x_ahd_ros.runtime.encoder_core.EncoderCore`.
+All the logic is in :class:`v2x_ahd_ros.runtime.encoder_core.EncoderCore`; this file only
+converts between messages and the core (one converter per payload kind).
 
     python -m v2x_ahd_ros.nodes.encoder_node --ros-args --params-file config/nodes.yaml \
         -p agent_id:=cav_1 -p checkpoint:=checkpoints/compact.pt
@@ -41,6 +43,7 @@ from v2x_ahd_ros.nodes import (
 from v2x_ahd_ros.pointcloud import PointCloudError, cloud_to_xyzi, xyzi_to_cloud_fields
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
 from v2x_ahd_ros.runtime.encoder_core import EncoderCore, EncoderOutput, EncoderParams
+from v2x_ahd_ros.strategy import get_strategy
 
 DEFAULTS = {
     "agent_id": "", "agent_type": 0, "sensor_height": 1.8, "mode": "intermediate",
@@ -71,7 +74,8 @@ class EncoderNode(Node):
             future_tolerance_s=float(p["future_tolerance_s"]))
         self.diag = Diagnostics(agent, self.get_logger().warning, float(p["warn_period_s"]))
         runner = None
-        if params.mode != "early":
+        self.strategy = get_strategy(params.mode)
+        if self.strategy.agent_needs_model:
             if not p["checkpoint"]:
                 raise ValueError(f"mode '{params.mode}' needs the checkpoint parameter")
             from v2x_ahd_ros.runtime.model_runner import ModelRunner
@@ -80,27 +84,22 @@ class EncoderNode(Node):
                                                  threads=int(p["threads"]) or None)
         self.core = EncoderCore(params, runner, self.diag)
         if runner is not None:
-            runner.warmup(("encode",) if params.mode == "intermediate" else ("encode", "fuse"))
+            runner.warmup(self.strategy.agent_warmup)
         self.p = p
         self.params = params
         out_q = reliable_qos(p["out_qos_depth"])
-        if params.mode == "intermediate":
-            from v2x_ahd_msgs.msg import CooperativeFeature
-
-            self._feature_cls = CooperativeFeature
-            self.pub_out = self.create_publisher(
-                CooperativeFeature, p["feature_topic"] or f"/{agent}/feature", out_q)
-        elif params.mode == "late":
-            from vision_msgs.msg import Detection3D, Detection3DArray, ObjectHypothesisWithPose
-
-            self._det_classes = (Detection3DArray, Detection3D, ObjectHypothesisWithPose)
-            self.pub_out = self.create_publisher(
-                Detection3DArray, p["detections_topic"] or f"/{agent}/detections_local", out_q)
-        else:
-            self.pub_out = self.create_publisher(
-                PointCloud2, p["shared_points_topic"] or f"/{agent}/shared_points", out_q)
+        payload = self.strategy.payload
+        # One message converter per payload kind (the strategy names the kind).
+        msg_cls, topic_param, self._to_msg = {
+            "feature": (self._feature_class(), "feature_topic", self._feature_msg),
+            "detections": (self._detection_classes()[0], "detections_topic",
+                           self._detections_msg),
+            "points": (PointCloud2, "shared_points_topic", self._cloud_msg),
+        }[payload.kind]
+        self.pub_out = self.create_publisher(msg_cls, p[topic_param] or payload.topic(agent),
+                                             out_q)
         self.pub_pose = None
-        if params.mode != "intermediate":
+        if payload.with_pose:
             self.pub_pose = self.create_publisher(
                 PoseStamped, p["shared_pose_topic"] or f"/{agent}/shared_pose", out_q)
         self.pub_time = self.create_publisher(Float64, "~/processing_time_ms", 10)
@@ -171,34 +170,49 @@ class EncoderNode(Node):
                                                {"mode": self.params.mode}))
 
     # -- outputs -------------------------------------------------------------------------------
-    def _publish(self, outputs: list[EncoderOutput]) -> None:
+    def _feature_class(self) -> type:
+        from v2x_ahd_msgs.msg import CooperativeFeature
+
+        self._feature_cls = CooperativeFeature
+        return CooperativeFeature
+
+    def _detection_classes(self) -> tuple[type, type, type]:
+        from vision_msgs.msg import Detection3D, Detection3DArray, ObjectHypothesisWithPose
+
+        self._det_classes = (Detection3DArray, Detection3D, ObjectHypothesisWithPose)
+        return self._det_classes
+
+    def _feature_msg(self, o: EncoderOutput) -> Any:
         from v2x_ahd_ros.features import fill_feature_msg
 
-        for o in outputs:
-            sec, nsec = divmod(o.stamp_ns, 1_000_000_000)
-            if o.feature is not None:
-                self.pub_out.publish(fill_feature_msg(self._feature_cls(), o.feature))
-            elif o.boxes is not None:
-                from v2x_ahd_ros.bag.detections import fill_detection_array
+        return fill_feature_msg(self._feature_cls(), o.feature)
 
-                arr_cls, det_cls, hyp_cls = self._det_classes
-                k = len(o.boxes)
-                self.pub_out.publish(fill_detection_array(
-                    arr_cls(), o.stamp_ns, self.params.frame_id, o.boxes, o.scores,
-                    ["vehicle"] * k, None, det_cls, hyp_cls))
-            else:
-                cf = xyzi_to_cloud_fields(o.points)
-                msg = PointCloud2()
-                msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec
-                msg.header.frame_id = self.params.frame_id
-                msg.height, msg.width = cf.height, cf.width
-                msg.fields = [PointField(name=f.name, offset=f.offset, datatype=f.datatype,
-                                         count=f.count) for f in cf.fields]
-                msg.is_bigendian, msg.point_step, msg.row_step = False, cf.point_step, cf.row_step
-                msg.data = array.array("B", cf.data)     # array: skips rclpy's per-byte check
-                msg.is_dense = cf.is_dense
-                self.pub_out.publish(msg)
+    def _detections_msg(self, o: EncoderOutput) -> Any:
+        from v2x_ahd_ros.bag.detections import fill_detection_array
+
+        arr_cls, det_cls, hyp_cls = self._det_classes
+        return fill_detection_array(arr_cls(), o.stamp_ns, self.params.frame_id, o.boxes,
+                                    o.scores, ["vehicle"] * len(o.boxes), None, det_cls, hyp_cls)
+
+    def _cloud_msg(self, o: EncoderOutput) -> PointCloud2:
+        sec, nsec = divmod(o.stamp_ns, 1_000_000_000)
+        cf = xyzi_to_cloud_fields(o.points)
+        msg = PointCloud2()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec
+        msg.header.frame_id = self.params.frame_id
+        msg.height, msg.width = cf.height, cf.width
+        msg.fields = [PointField(name=f.name, offset=f.offset, datatype=f.datatype,
+                                 count=f.count) for f in cf.fields]
+        msg.is_bigendian, msg.point_step, msg.row_step = False, cf.point_step, cf.row_step
+        msg.data = array.array("B", cf.data)     # array: skips rclpy's per-byte check
+        msg.is_dense = cf.is_dense
+        return msg
+
+    def _publish(self, outputs: list[EncoderOutput]) -> None:
+        for o in outputs:
+            self.pub_out.publish(self._to_msg(o))
             if self.pub_pose is not None:
+                sec, nsec = divmod(o.stamp_ns, 1_000_000_000)
                 ps = PoseStamped()
                 ps.header.stamp.sec, ps.header.stamp.nanosec = sec, nsec
                 ps.header.frame_id = self.params.world_frame_id

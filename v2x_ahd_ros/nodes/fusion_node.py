@@ -2,9 +2,11 @@
 
 Inputs per agent (``agents`` parameter, the ego included or not; empty = accept every agent
 whose topic ``/<agent>/<suffix>`` is discovered, checked every ``discovery_period_s``; with a
-list, discovered agents outside it are counted as ``unknown_agent`` drops), by ``mode``:
+list, discovered agents outside it are counted as ``unknown_agent`` drops), the payload of the
+cooperation strategy (``mode``; ``v2x_ahd_ros.strategy``):
 
 * intermediate: ``/<agent>/feature`` (CooperativeFeature);
+* none: the ego's own ``/<ego>/feature`` only (nobody else is subscribed);
 * late: ``/<agent>/detections_local`` (Detection3DArray) + ``/<agent>/shared_pose``;
 * early: ``/<agent>/shared_points`` (PointCloud2) + ``/<agent>/shared_pose``.
 
@@ -51,7 +53,6 @@ DEFAULTS = {
     "detections_topic": "", "markers_topic": "", "marker_lifetime_s": 0.3,
     "qos_depth": 10, "poll_period_s": 0.01, "diagnostics_period_s": 1.0, "warn_period_s": 2.0,
 }
-SUFFIX = {"intermediate": "feature", "late": "detections_local", "early": "shared_points"}
 _NAME = re.compile(r"^/([A-Za-z][A-Za-z0-9_]*)/([a-z_]+)$")
 
 
@@ -77,7 +78,8 @@ class FusionNode(Node):
         self.diag = Diagnostics(f"fusion {ego}", self.get_logger().warning,
                                 float(p["warn_period_s"]))
         self.core = FusionCore(params, runner, self.diag)
-        runner.warmup({"intermediate": ("fuse",), "late": (), "early": ("early",)}[params.mode])
+        self.strategy = self.core.strategy
+        runner.warmup(self.strategy.ego_warmup)
         self.p, self.params = p, params
         from vision_msgs.msg import Detection3D, Detection3DArray, ObjectHypothesisWithPose
 
@@ -93,7 +95,14 @@ class FusionNode(Node):
 
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._subscribed: set[str] = set()
-        for agent in dict.fromkeys([ego, *params.agents]):
+        # One raw-message reader per payload kind (the strategy names the kind).
+        self._payload_sub = {
+            "feature": (self._feature_class, self._on_feature),
+            "detections": (lambda: self._det_classes[0], self._on_dets),
+            "points": (lambda: PointCloud2, self._on_points),
+        }[self.strategy.payload.kind]
+        others = [] if self.strategy.ego_only else list(params.agents)
+        for agent in dict.fromkeys([ego, *others]):
             self._subscribe(agent)
         # Discovery runs always: with an agents list, topics of other agents are subscribed too
         # so that their messages show up as unknown_agent drops instead of passing unnoticed.
@@ -106,30 +115,30 @@ class FusionNode(Node):
             f"model {runner.model_id}")
 
     # -- subscriptions -------------------------------------------------------------------------
+    @staticmethod
+    def _feature_class() -> type:
+        from v2x_ahd_msgs.msg import CooperativeFeature
+
+        return CooperativeFeature
+
     def _subscribe(self, agent: str) -> None:
         if agent in self._subscribed:
             return
         self._subscribed.add(agent)
         q = reliable_qos(self.p["qos_depth"])
-        mode = self.params.mode
-        if mode == "intermediate":
-            from v2x_ahd_msgs.msg import CooperativeFeature
-
-            self.create_subscription(CooperativeFeature, f"/{agent}/feature",
-                                     lambda b, a=agent: self._on_feature(a, b), q, raw=True)
-            return
-        self.create_subscription(PoseStamped, f"/{agent}/shared_pose",
-                                 lambda b, a=agent: self._on_pose(a, b), q, raw=True)
-        if mode == "late":
-            self.create_subscription(self._det_classes[0], f"/{agent}/detections_local",
-                                     lambda b, a=agent: self._on_dets(a, b), q, raw=True)
-        else:
-            self.create_subscription(PointCloud2, f"/{agent}/shared_points",
-                                     lambda b, a=agent: self._on_points(a, b), q, raw=True)
+        payload = self.strategy.payload
+        msg_cls, callback = self._payload_sub
+        self.create_subscription(msg_cls(), payload.topic(agent),
+                                 lambda b, a=agent, cb=callback: cb(a, b), q, raw=True)
+        if payload.with_pose:
+            self.create_subscription(PoseStamped, f"/{agent}/shared_pose",
+                                     lambda b, a=agent: self._on_pose(a, b), q, raw=True)
 
     @guarded
     def _discover(self) -> None:
-        suffix = SUFFIX[self.params.mode]
+        if self.strategy.ego_only:          # nobody else is fused: nothing to discover
+            return
+        suffix = self.strategy.payload.topic_suffix
         for name, _types in self.get_topic_names_and_types():
             m = _NAME.match(name)
             if m and m.group(2) == suffix and m.group(1) not in self._subscribed:
@@ -147,11 +156,9 @@ class FusionNode(Node):
     # -- callbacks -----------------------------------------------------------------------------
     @guarded
     def _on_feature(self, agent: str, raw: bytes) -> None:
-        from v2x_ahd_msgs.msg import CooperativeFeature
-
         from v2x_ahd_ros.features import FeatureError, fields_from_msg
 
-        msg = self._decode(raw, CooperativeFeature, agent, "feature")
+        msg = self._decode(raw, self._feature_class(), agent, "feature")
         if msg is None:
             return
         try:

@@ -4,11 +4,10 @@ Per sweep, in order: stamp checks (future / out of order / repeated), point chec
 points removed, empty clouds dropped, clouds beyond ``max_points`` subsampled deterministically
 to ``max_points`` -- every k-th point on an evenly spaced index grid, so the node keeps publishing
 and the result is reproducible), pose matching by stamp (exact or nearest within a tolerance; a
-cloud whose pose has not arrived yet waits up to ``pose_wait_s``), then the mode's work:
-
-* ``intermediate``: pillars + student encoder + compressor -> CooperativeFeature fields;
-* ``late``: the single-agent detector on its own view -> boxes in its sensor frame;
-* ``early``: the (cleaned) cloud itself, shared with the matched pose.
+cloud whose pose has not arrived yet waits up to ``pose_wait_s``), then the cooperation
+strategy's agent side (``v2x_ahd_ros.strategy``, ``Strategy.share``), e.g. intermediate:
+pillars + student encoder + compressor -> CooperativeFeature fields; late: the single-agent
+detector -> boxes in its sensor frame; early: the (cleaned) cloud itself.
 
 Every refusal is a :class:`~v2x_ahd_ros.runtime.diagnostics.Diagnostics` drop with a reason.
 """
@@ -22,13 +21,13 @@ from typing import Any
 
 import numpy as np
 
-from v2x_ahd_ros.features import FeatureError, FeatureSpec, encode_feature
+from v2x_ahd_ros.features import FeatureError, FeatureSpec
 from v2x_ahd_ros.geometry import is_rigid_transform
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
+from v2x_ahd_ros.strategy import AgentSweep, Strategy, get_strategy
 
-__all__ = ["EncoderCore", "EncoderOutput", "EncoderParams", "PoseBuffer", "MODES", "subsample"]
+__all__ = ["EncoderCore", "EncoderOutput", "EncoderParams", "PoseBuffer", "subsample"]
 
-MODES = ("intermediate", "late", "early")
 NS = 1_000_000_000
 
 
@@ -50,8 +49,7 @@ class EncoderParams:
     max_pending: int = 16
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"mode '{self.mode}' is not one of {', '.join(MODES)}")
+        get_strategy(self.mode)          # an unknown mode fails here, listing the valid ones
         if not self.frame_id:
             self.frame_id = f"{self.agent_id}/lidar"
         if self.max_points < 1:
@@ -126,9 +124,10 @@ class EncoderCore:
         self.p = params
         self.runner = runner
         self.diag = diag
-        if params.mode != "early" and runner is None:
+        self.strategy: Strategy = get_strategy(params.mode)
+        if self.strategy.agent_needs_model and runner is None:
             raise ValueError(f"mode '{params.mode}' needs a model (checkpoint)")
-        if params.mode == "intermediate" and spec is None:
+        if spec is None and runner is not None:
             spec = runner.feature_spec()
         self.spec = spec
         self.poses = PoseBuffer()
@@ -241,28 +240,23 @@ class EncoderCore:
         return out
 
     def _process(self, stamp_ns: int, pts: np.ndarray, T: np.ndarray) -> EncoderOutput | None:
-        from v2x_ahd_ros.runtime.model_runner import Timings
+        from v2x_ahd_ros.model.stages import Timings
 
         t0 = time.perf_counter()
         timings = Timings()
-        res = EncoderOutput(stamp_ns=stamp_ns, T_map_sensor=T, mode=self.p.mode,
-                            n_points=int(pts.shape[0]))
-        if self.p.mode == "intermediate":
-            fmap = self.runner.encode(pts, self.p.sensor_height, timings)
-            try:
-                res.feature = encode_feature(
-                    fmap, self.spec, agent_id=self.p.agent_id, agent_type=self.p.agent_type,
-                    stamp_ns=stamp_ns, frame_id=self.p.frame_id, T_map_sensor=T,
-                    sensor_height=self.p.sensor_height, sequence=self.sequence,
-                    world_frame_id=self.p.world_frame_id)
-            except FeatureError as exc:
-                self.diag.drop(exc.reason, str(exc))
-                return None
+        sweep = AgentSweep(self.p.agent_id, self.p.agent_type, stamp_ns, pts, T,
+                           self.p.sensor_height, self.p.frame_id, self.p.world_frame_id,
+                           self.sequence)
+        try:
+            shared = self.strategy.share(self.runner, sweep, self.spec, timings)
+        except FeatureError as exc:
+            self.diag.drop(exc.reason, str(exc))
+            return None
+        if shared.feature is not None:
             self.sequence += 1
-        elif self.p.mode == "late":
-            res.boxes, res.scores = self.runner.detect_local(pts, self.p.sensor_height, timings)
-        else:
-            res.points = pts
+        res = EncoderOutput(stamp_ns=stamp_ns, T_map_sensor=T, mode=self.p.mode,
+                            feature=shared.feature, boxes=shared.boxes, scores=shared.scores,
+                            points=shared.points, n_points=int(pts.shape[0]))
         res.processing_ms = (time.perf_counter() - t0) * 1e3
         res.stages_ms = dict(timings.ms)
         self.diag.time("processing_ms", res.processing_ms)

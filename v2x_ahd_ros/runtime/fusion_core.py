@@ -1,8 +1,10 @@
 """Ego fusion core: gather what the agents shared for each ego sweep, then fuse and detect.
 
 Plain Python (no rclpy). One ``Contribution`` per (agent, sweep): a decoded feature
-(intermediate), boxes in the agent's sensor frame (late) or its cloud (early), always with the
-agent's pose ``T_map_sensor``. Gathering rules (every refusal is a counted, throttled drop):
+(intermediate, none), boxes in the agent's sensor frame (late) or its cloud (early), always with
+the agent's pose ``T_map_sensor``. What a fired frame computes is the cooperation strategy's ego
+side (``Strategy.combine``, ``v2x_ahd_ros.strategy``). Gathering rules (every refusal is a
+counted, throttled drop):
 
 * the ego's own contribution opens a frame; the frame fires ``wait_s`` after it arrived (from
   :meth:`FusionCore.poll`, driven by a timer) or as soon as every expected agent has delivered;
@@ -13,6 +15,8 @@ agent's pose ``T_map_sensor``. Gathering rules (every refusal is a counted, thro
 * a second contribution of the same agent for the same stamp is a ``duplicate_agent`` (the first
   is kept); an agent not in the configured list is ``unknown_agent``; a contribution whose
   ``agent_id`` disagrees with the topic it came on is ``agent_mismatch``;
+* with an ego-only strategy (``none``) every other agent's contribution is ``ego_only`` and a
+  frame fires as soon as the ego's own contribution arrives;
 * ego stamps that do not advance are ``out_of_order``; stamps ahead of the clock ``future_stamp``;
 * an agent holding more than ``buffer_per_agent`` unused contributions loses its oldest one
   (``buffer_overflow``), so an agent running ahead of a silent ego cannot grow the buffer.
@@ -32,9 +36,9 @@ from typing import Any
 import numpy as np
 
 from v2x_ahd_ros.features import FeatureError, FeatureSpec, decode_feature
-from v2x_ahd_ros.geometry import inv_se3, is_rigid_transform, transform_boxes, transform_points
+from v2x_ahd_ros.geometry import inv_se3, is_rigid_transform
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
-from v2x_ahd_ros.runtime.encoder_core import MODES
+from v2x_ahd_ros.strategy import Contribution, Strategy, get_strategy
 
 __all__ = ["Contribution", "FusionCore", "FusionOutput", "FusionParams", "PosePairer"]
 
@@ -56,22 +60,10 @@ class FusionParams:
     buffer_per_agent: int = 8           # unused contributions kept per agent (oldest dropped)
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"mode '{self.mode}' is not one of {', '.join(MODES)}")
+        get_strategy(self.mode)          # an unknown mode fails here, listing the valid ones
         if not self.frame_id:
             self.frame_id = f"{self.ego_id}/lidar"
         self.agents = tuple(self.agents)
-
-
-@dataclass
-class Contribution:
-    agent_id: str
-    stamp_ns: int
-    T_map_sensor: np.ndarray
-    payload: Any                        # np (C,H,W) | (boxes, scores) | (N,4) points
-    nbytes: int = 0
-    sensor_height: float = 1.8
-    arrived_ns: int = 0
 
 
 @dataclass
@@ -154,19 +146,22 @@ class PosePairer:
 
 
 class FusionCore:
-    """See the module docstring. ``runner``: ModelRunner (None allowed in late mode only)."""
+    """See the module docstring. ``runner``: ModelRunner (None allowed when the strategy runs
+    no model on the ego, i.e. late: then ``cfg`` gives the head thresholds and grid)."""
 
     def __init__(self, params: FusionParams, runner: Any | None, diag: Diagnostics,
                  spec: FeatureSpec | None = None, cfg: Any | None = None) -> None:
         self.p, self.runner, self.diag = params, runner, diag
-        if params.mode != "late" and runner is None:
+        self.strategy: Strategy = get_strategy(params.mode)
+        if self.strategy.ego_needs_model and runner is None:
             raise ValueError(f"mode '{params.mode}' needs a model (checkpoint)")
-        if params.mode == "intermediate" and spec is None:
+        if spec is None and runner is not None:
             spec = runner.feature_spec()
         self.spec = spec
         self.cfg = cfg if cfg is not None else (runner.cfg if runner is not None else None)
-        if params.mode == "late" and self.cfg is None:
-            raise ValueError("late mode needs the model config (head thresholds, grid)")
+        if self.cfg is None:
+            raise ValueError(f"mode '{params.mode}' needs the model config (head thresholds, "
+                             "grid)")
         self._buf: dict[str, dict[int, Contribution]] = {}
         self._frames: list[_Frame] = []
         self._last_ego_stamp: int | None = None
@@ -185,7 +180,8 @@ class FusionCore:
         if not self._check_agent(f.agent_id, topic_agent, f.stamp_ns):
             return []
         c = Contribution(f.agent_id, f.stamp_ns, f.T_map_sensor, f.tensor,
-                         f.nbytes if nbytes is None else int(nbytes), f.sensor_height, now_ns)
+                         f.nbytes if nbytes is None else int(nbytes), f.sensor_height, now_ns,
+                         int(f.agent_type))
         return self.add(c, now_ns)
 
     def on_detections(self, agent: str, stamp_ns: int, boxes: np.ndarray, scores: np.ndarray,
@@ -235,6 +231,10 @@ class FusionCore:
             return []
         if c.agent_id == self.p.ego_id:
             return self._add_ego(c, now_ns)
+        if self.strategy.ego_only:
+            self.diag.drop("ego_only", f"agent '{c.agent_id}' (stamp {c.stamp_ns} ns): mode "
+                                       f"'{self.p.mode}' fuses the ego alone")
+            return []
         buf = self._buf.setdefault(c.agent_id, {})
         if c.stamp_ns in buf or c.stamp_ns in self._used.get(c.agent_id, ()):
             self.diag.drop("duplicate_agent", f"agent '{c.agent_id}' sent twice for stamp "
@@ -304,12 +304,15 @@ class FusionCore:
         return out + self._fire_complete(now_ns)
 
     def _expected_others(self) -> set[str]:
+        if self.strategy.ego_only:
+            return set()
         return {a for a in self.p.agents if a != self.p.ego_id}
 
     def _fire_complete(self, now_ns: int) -> list[FusionOutput]:
         """Fire the oldest frame early when every expected agent has delivered for it."""
         expected = self._expected_others()
-        if not self._frames or not self.p.agents:     # discovery: only the window fires
+        # Discovery (no agents list): only the window fires, unless nobody else is ever fused.
+        if not self._frames or not (self.p.agents or self.strategy.ego_only):
             return []
         fr = self._frames[0]
         tol = self.p.max_age_s * NS
@@ -364,44 +367,15 @@ class FusionCore:
         T_map_ego = ego.T_map_sensor
         T_ego = np.stack([inv_se3(T_map_ego) @ c.T_map_sensor for c in group])
         T_ego[0] = np.eye(4)            # exact identity for the ego, as the offline samples
-        stages: dict[str, float] = {}
-        if self.p.mode == "intermediate":
-            from v2x_ahd_ros.runtime.model_runner import Timings
-            tm = Timings()
-            boxes, scores = self.runner.fuse_detect([c.payload for c in group], T_ego,
-                                                    ego.sensor_height, tm)
-            stages = tm.ms
-        elif self.p.mode == "late":
-            boxes, scores = self._late(group, T_ego)
-        else:
-            from v2x_ahd_ros.runtime.model_runner import Timings
-            tm = Timings()
-            pairs = zip(T_ego, group, strict=True)
-            pts = np.concatenate([transform_points(T, c.payload) for T, c in pairs])
-            boxes, scores = self.runner.detect_early(pts, self.p.ego_sensor_height, tm)
-            stages = tm.ms
+        from v2x_ahd_ros.model.stages import Timings
+
+        tm = Timings()
+        boxes, scores = self.strategy.combine(self.runner, self.cfg, group, T_ego,
+                                              self.p.ego_sensor_height, tm)
+        stages = dict(tm.ms)
         ms = (time.perf_counter() - t0) * 1e3
         self.diag.time("compute_ms", ms)
         self.diag.count("frames")
         return FusionOutput(ego.stamp_ns, self.p.frame_id, boxes, scores,
                             [c.agent_id for c in group], int(sum(c.nbytes for c in group)), ms,
                             stages)
-
-    def _late(self, group: list[Contribution], T_ego: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
-        """Boxes of every agent -> ego frame, then the model's own post-processing (score and
-        extent filters, rotated NMS, range) on the union, as the offline late mode does."""
-        from v2x_ahd_ros.eval.postprocess import postprocess
-
-        pairs = zip(T_ego, group, strict=True)
-        boxes = np.concatenate([transform_boxes(T, c.payload[0]) for T, c in pairs])
-        scores = np.concatenate([c.payload[1] for c in group])
-        if len(boxes) == 0:
-            return boxes.reshape(0, 7), scores
-        # postprocess works in the height-normalized ego frame (its z-range test)
-        shift = self.p.ego_sensor_height - self.cfg.grid.ref_sensor_height
-        boxes[:, 2] += shift
-        boxes, scores = postprocess(boxes, scores, self.cfg.head, self.cfg.grid)
-        boxes = np.array(boxes, dtype=np.float64).reshape(-1, 7)
-        boxes[:, 2] -= shift
-        return boxes, np.asarray(scores, dtype=np.float64).reshape(-1)

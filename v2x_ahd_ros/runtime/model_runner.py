@@ -1,22 +1,28 @@
-"""The model's run-time split behind numpy in / numpy out (used by the core objects and bench).
+"""The model's run-time stages behind numpy in / numpy out (the nodes, profiling and bench).
 
 ``ModelRunner`` owns the device choice, ``inference_mode``, the height normalization of points
-(``z += sensor_height - ref_sensor_height``) and of boxes (``z -= ...``) and the wire cast, so the
-nodes and the benchmarks call the model in exactly one way:
+(``z += sensor_height - ref_sensor_height``) and of boxes (``z -= ...``) and the wire cast, and it
+runs the model only through its declared stages (``model.stages.run_stages``), so the nodes, the
+profiler and the offline strategies execute the same steps. With a :class:`Timings`, every stage's
+milliseconds are recorded under its name (CUDA synchronized around each stage):
 
 * ``encode(points, sensor_height)`` -> the (C/ratio, H, W) float32 map the wire carries (before
-  the wire cast; :func:`v2x_ahd_ros.features.encode_feature` casts it);
-* ``fuse_detect(maps, T_ego_agent, ego_sensor_height)`` -> boxes (K, 7) in the true ego sensor
-  frame + scores (K,);
-* ``detect_local(points, sensor_height)`` -> single-agent boxes (encode -> wire cast -> decode with
-  itself only, i.e. what intermediate fusion gives when nobody else is heard);
+  the wire cast; :func:`v2x_ahd_ros.features.encode_feature` casts it); stages ``pillars``,
+  ``encoder``, ``compress`` [, ``select``];
+* ``fuse_detect(maps, T_ego_agent, ego_sensor_height, agent_types=, time_delay=)`` -> boxes (K, 7)
+  in the true ego sensor frame + scores (K,); stages ``decode``, ``warp``, ``fuse``, ``head``,
+  ``postprocess``;
+* ``detect_local(points, sensor_height)`` -> single-agent boxes (encode -> wire cast -> ego stages
+  with itself only, i.e. what intermediate fusion gives when nobody else is heard);
 * ``detect_early(points_in_ego, ego_sensor_height)`` -> boxes of the early-fusion detector.
+
+The feature shape and stride come from the model's config (``V2XAHD.wire_shape``), never from a
+probe run.
 """
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +30,7 @@ import numpy as np
 import torch
 
 from v2x_ahd_ros.features import FeatureSpec, wire_roundtrip
+from v2x_ahd_ros.model.stages import EgoInput, Timings, run_stages
 
 __all__ = ["ModelRunner", "Timings", "resolve_device"]
 
@@ -39,31 +46,6 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-@dataclass
-class Timings:
-    """Wall-clock milliseconds of the stages of one call (synchronized on CUDA)."""
-
-    ms: dict[str, float] = field(default_factory=dict)
-
-    def add(self, key: str, ms: float) -> None:
-        self.ms[key] = self.ms.get(key, 0.0) + ms
-
-
-class _Stage:
-    def __init__(self, timings: Timings, key: str, device: torch.device) -> None:
-        self.t, self.key, self.dev = timings, key, device
-
-    def __enter__(self) -> None:
-        if self.dev.type == "cuda":
-            torch.cuda.synchronize(self.dev)
-        self.t0 = time.perf_counter()
-
-    def __exit__(self, *exc: Any) -> None:
-        if self.dev.type == "cuda":
-            torch.cuda.synchronize(self.dev)
-        self.t.add(self.key, (time.perf_counter() - self.t0) * 1e3)
-
-
 class ModelRunner:
     """numpy <-> model calls on one device; see the module docstring."""
 
@@ -77,7 +59,6 @@ class ModelRunner:
         self.model_id = model_id
         self.ref_height = float(cfg.grid.ref_sensor_height)
         self.wire_dtype = str(cfg.compression.wire_dtype)
-        self._feature_shape: tuple[int, int, int] | None = None
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, device: str = "auto",
@@ -98,31 +79,28 @@ class ModelRunner:
         pts = np.concatenate([idx, np.concatenate(clouds)], axis=1)
         return torch.from_numpy(pts).to(self.device)
 
-    def _predict(self, head_out: Any) -> tuple[np.ndarray, np.ndarray]:
-        predict = getattr(self.model, "predict", None) or self.model.postprocess
-        det = predict(head_out)[0]
-        boxes = det.boxes.detach().to("cpu", torch.float64).numpy().reshape(-1, 7)
+    def _boxes(self, dets: list[Any], ego_sensor_height: float) -> tuple[np.ndarray, np.ndarray]:
+        det = dets[0]
+        boxes = det.boxes.detach().to("cpu", torch.float64).numpy().reshape(-1, 7).copy()
         scores = det.scores.detach().to("cpu", torch.float64).numpy().reshape(-1)
+        boxes[:, 2] -= ego_sensor_height - self.ref_height
         return boxes, scores
 
     @property
     def feature_shape(self) -> tuple[int, int, int]:
-        """(C/ratio, H, W) of one agent's wire map (measured once on a one-point cloud)."""
-        if self._feature_shape is None:
-            probe = np.zeros((1, 4), np.float32)
-            self._feature_shape = tuple(self.encode(probe, self.ref_height).shape)
-        return self._feature_shape
+        """(C/ratio, H, W) of one agent's wire map (from the model config)."""
+        return tuple(int(v) for v in self.model.wire_shape)
 
     @property
     def feature_stride(self) -> int:
-        return int(self.cfg.grid.ny // self.feature_shape[1])
+        return int(self.model.stride)
 
     def feature_spec(self) -> FeatureSpec:
         """What this model's feature messages carry (shape, grid, model id, wire dtype)."""
         return FeatureSpec.from_grid(self.feature_shape, self.cfg.grid, self.feature_stride,
                                      self.model_id, self.wire_dtype)
 
-    def warmup(self, stages: tuple[str, ...]) -> None:
+    def warmup(self, stages: Sequence[str]) -> None:
         """Run ``encode`` / ``fuse`` / ``early`` once on a small cloud, so the first real sweep
         does not pay the one-off costs (allocator, kernels, rulebook caches)."""
         g = self.cfg.grid
@@ -143,27 +121,28 @@ class ModelRunner:
     def encode(self, points: np.ndarray, sensor_height: float,
                timings: Timings | None = None) -> np.ndarray:
         """(N, 4) sensor-frame points -> (C/ratio, H, W) float32 (before the wire cast)."""
-        t = timings or Timings()
-        with _Stage(t, "encode", self.device):
-            pts = self._with_index([self._shift(points, sensor_height)])
-            out = self.model.encode(pts, 1)
-        return out[0].float().cpu().numpy()
+        pts = self._with_index([self._shift(points, sensor_height)])
+        state = run_stages(self.model.agent_stages(1), pts, timings, self.device)
+        return state.wire[0].float().cpu().numpy()
 
     @torch.inference_mode()
     def fuse_detect(self, maps: list[np.ndarray], T_ego_agent: np.ndarray,
-                    ego_sensor_height: float,
-                    timings: Timings | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Wire maps (ego first) + (A, 4, 4) -> boxes in the true ego sensor frame, scores."""
-        t = timings or Timings()
-        with _Stage(t, "fuse_detect", self.device):
-            x = torch.from_numpy(np.stack(maps).astype(np.float32)).to(self.device)
-            rl = torch.tensor([len(maps)], dtype=torch.long, device=self.device)
-            T = torch.from_numpy(np.asarray(T_ego_agent, np.float32)).to(self.device)
-            head = self.model.decode_fuse_detect(x, rl, T)
-        with _Stage(t, "postprocess", self.device):
-            boxes, scores = self._predict(head)
-        boxes[:, 2] -= ego_sensor_height - self.ref_height
-        return boxes, scores
+                    ego_sensor_height: float, timings: Timings | None = None, *,
+                    agent_types: Sequence[int] | None = None,
+                    time_delay: Sequence[float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Wire maps (ego first) + (A, 4, 4) [+ agent types, delays in s] -> boxes in the true
+        ego sensor frame, scores."""
+        dev = self.device
+        x = torch.from_numpy(np.stack(maps).astype(np.float32)).to(dev)
+        inp = EgoInput(
+            x, torch.tensor([len(maps)], dtype=torch.long, device=dev),
+            torch.from_numpy(np.asarray(T_ego_agent, np.float32)).to(dev),
+            None if agent_types is None else torch.as_tensor(list(agent_types), dtype=torch.long,
+                                                             device=dev),
+            None if time_delay is None else torch.as_tensor(np.asarray(time_delay, np.float32),
+                                                            device=dev))
+        dets = run_stages(self.model.ego_stages(), inp, timings, dev)
+        return self._boxes(dets, ego_sensor_height)
 
     def detect_local(self, points: np.ndarray, sensor_height: float,
                      timings: Timings | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -175,11 +154,6 @@ class ModelRunner:
     def detect_early(self, points_ego: np.ndarray, ego_sensor_height: float,
                      timings: Timings | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(N, 4) points of all agents in the true ego sensor frame -> boxes, scores."""
-        t = timings or Timings()
-        with _Stage(t, "detect_early", self.device):
-            pts = self._with_index([self._shift(points_ego, ego_sensor_height)])
-            head = self.model.detect_early(pts, 1)
-        with _Stage(t, "postprocess", self.device):
-            boxes, scores = self._predict(head)
-        boxes[:, 2] -= ego_sensor_height - self.ref_height
-        return boxes, scores
+        pts = self._with_index([self._shift(points_ego, ego_sensor_height)])
+        dets = run_stages(self.model.early_stages(), (pts, 1), timings, self.device)
+        return self._boxes(dets, ego_sensor_height)

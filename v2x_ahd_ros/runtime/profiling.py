@@ -1,33 +1,33 @@
 """Per-stage timing of the run-time pipeline (ROS-free: torch + our model modules + the codec).
 
-``StagedPipeline`` runs exactly the computation of ``V2XAHD.encode`` / ``decode_fuse_detect`` /
-``predict`` split into named stages, synchronizing CUDA around each one:
+``StagedPipeline`` does not rebuild the pipeline: it calls :class:`ModelRunner`, which runs the
+model's declared stages (``V2XAHD.agent_stages`` / ``ego_stages``) with per-stage timings, and
+adds the codec steps around them:
 
-agent side: ``pillars`` (pillarize), ``encoder`` (PFN + backbone + neck), ``compress``,
-``serialize`` (wire cast + CooperativeFeature payload via the codec);
-ego side: ``decode`` (payload validation + fp16 -> fp32 + host -> device + decompress),
-``warp`` (warp to the ego grid + regroup), ``fuse``, ``head``, ``nms`` (box decoding, score
-filter, rotated NMS). Used by bench/bench_latency.py (CPU, plus DDS transport) and
-bench/gpu_bench.py (CUDA); neither imports rclpy through this module.
+agent side: ``pillars``, ``encoder``, ``compress`` (+ ``select`` for a fusion method that
+chooses the shared cells), ``serialize`` (wire cast + CooperativeFeature payload via the codec);
+ego side: ``unpack`` (payload validation + fp16 -> fp32 + relative poses), ``decode``
+(host -> device + decompress), ``warp``, ``fuse``, ``head``, ``postprocess`` (box decoding,
+score filter, rotated NMS). Every stage also reports ``<stage>/cpu`` (process CPU time).
+Used by bench/bench_latency.py (CPU, plus DDS transport) and bench/gpu_bench.py (CUDA).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 
-from v2x_ahd_ros.features import FeatureSpec, decode_feature, encode_feature
+from v2x_ahd_ros.features import decode_feature, encode_feature
+from v2x_ahd_ros.runtime.model_runner import ModelRunner, Timings
 
 __all__ = ["AGENT_STAGES", "EGO_STAGES", "StagedPipeline", "StageTimes", "bench_clouds"]
 
 AGENT_STAGES = ("pillars", "encoder", "compress", "serialize")
-EGO_STAGES = ("decode", "warp", "fuse", "head", "nms")
+EGO_STAGES = ("unpack", "decode", "warp", "fuse", "head", "postprocess")
 
 
 @dataclass
@@ -41,81 +41,66 @@ class StageTimes:
         v = self.ms.get(key)
         return float(np.median(v)) if v else float("nan")
 
+    def extend(self, t: Timings) -> None:
+        for k, v in t.ms.items():
+            self.add(k, v)
+
+
+class _Timed:
+    """Time a non-model step (codec) like run_stages times a model stage."""
+
+    def __init__(self, t: Timings, key: str, device: torch.device) -> None:
+        self.t, self.key, self.dev = t, key, device
+
+    def __enter__(self) -> None:
+        if self.dev.type == "cuda":
+            torch.cuda.synchronize(self.dev)
+        self.t0, self.c0 = time.perf_counter(), time.process_time()
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.dev.type == "cuda":
+            torch.cuda.synchronize(self.dev)
+        self.t.add(self.key, (time.perf_counter() - self.t0) * 1e3)
+        self.t.add(self.key + "/cpu", (time.process_time() - self.c0) * 1e3)
+
 
 class StagedPipeline:
     """One model on one device, timed stage by stage (see the module docstring)."""
 
     def __init__(self, model: Any, cfg: Any, device: torch.device, model_id: str = "bench"
                  ) -> None:
-        self.model = model.to(device).eval()
-        self.cfg, self.device = cfg, device
-        self.ref = float(cfg.grid.ref_sensor_height)
-        with torch.inference_mode():
-            probe = torch.zeros(1, 5, device=device)
-            shape = tuple(self.model.encode(probe, 1).shape[1:])
-        stride = cfg.grid.ny // shape[1]
-        self.spec = FeatureSpec.from_grid(shape, cfg.grid, stride, model_id,
-                                          cfg.compression.wire_dtype)
+        self.runner = ModelRunner(model, cfg, device=str(device), model_id=model_id)
+        self.model, self.cfg, self.device = self.runner.model, cfg, self.runner.device
+        self.spec = self.runner.feature_spec()      # shape and stride from the config
 
-    @contextmanager
-    def _stage(self, times: StageTimes, key: str) -> Iterator[None]:
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        t0, c0 = time.perf_counter(), time.process_time()
-        yield
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        times.add(key, (time.perf_counter() - t0) * 1e3)
-        # CPU time of the whole process (all torch threads): robust on a shared, loaded host
-        times.add(key + "/cpu", (time.process_time() - c0) * 1e3)
-
-    @torch.inference_mode()
     def agent_side(self, points: np.ndarray, T_map_sensor: np.ndarray, sensor_height: float,
                    times: StageTimes, agent_id: str = "cav_0", stamp_ns: int = 0
-                   ) -> tuple[dict[str, Any], torch.Tensor]:
+                   ) -> tuple[dict[str, Any], np.ndarray]:
         """(N, 4) sensor-frame points -> CooperativeFeature fields (+ the fp32 wire map)."""
-        m = self.model
-        enc = m.student
-        pts = np.ascontiguousarray(points[:, :4], np.float32).copy()
-        pts[:, 2] += np.float32(sensor_height - self.ref)
-        with self._stage(times, "pillars"):
-            x = torch.from_numpy(np.concatenate([np.zeros((len(pts), 1), np.float32), pts], 1))
-            p = enc.pillarize(x.to(self.device), 1)
-        with self._stage(times, "encoder"):
-            feat = enc.neck(enc.backbone(enc.backbone_input(p, enc.pfn(p)))).contiguous()
-        with self._stage(times, "compress"):
-            wire = m.compressor.compress(feat)
-        with self._stage(times, "serialize"):
-            fields = encode_feature(wire[0].cpu().numpy(), self.spec, agent_id=agent_id,
-                                    agent_type=0, stamp_ns=stamp_ns,
-                                    frame_id=f"{agent_id}/lidar", T_map_sensor=T_map_sensor,
-                                    sensor_height=sensor_height, sequence=0)
-        return fields, wire[0]
+        t = Timings(cpu=True)
+        wire = self.runner.encode(points, sensor_height, t)
+        with _Timed(t, "serialize", self.device):
+            fields = encode_feature(wire, self.spec, agent_id=agent_id, agent_type=0,
+                                    stamp_ns=stamp_ns, frame_id=f"{agent_id}/lidar",
+                                    T_map_sensor=T_map_sensor, sensor_height=sensor_height,
+                                    sequence=0)
+        times.extend(t)
+        return fields, wire
 
-    @torch.inference_mode()
     def ego_side(self, fields: list[dict[str, Any]], times: StageTimes
                  ) -> tuple[np.ndarray, np.ndarray]:
-        """Feature fields (ego first) -> boxes (height-normalized ego frame), scores."""
-        m = self.model
-        with self._stage(times, "decode"):
+        """Feature fields (ego first) -> boxes (true ego sensor frame), scores."""
+        t = Timings(cpu=True)
+        with _Timed(t, "unpack", self.device):
             dec = [decode_feature(f, self.spec) for f in fields]
-            x = torch.from_numpy(np.stack([d.tensor for d in dec])).to(self.device)
             T_map_ego = dec[0].T_map_sensor
             T = np.stack([np.linalg.inv(T_map_ego) @ d.T_map_sensor for d in dec])
             T[0] = np.eye(4)
-            T_t = torch.from_numpy(T.astype(np.float32)).to(self.device)
-            rl = torch.tensor([len(dec)], device=self.device)
-            feature = m.compressor.decompress(x)
-        with self._stage(times, "warp"):
-            xs, mask = m.fusion.warp_and_regroup(feature, rl, T_t, m.grid, m.stride)
-        with self._stage(times, "fuse"):
-            fused = m.fusion.fuse(xs, mask)
-        with self._stage(times, "head"):
-            head = m.head(fused)
-        with self._stage(times, "nms"):
-            det = m.predict(head)[0]
-            boxes = det.boxes.cpu().numpy()
-            scores = det.scores.cpu().numpy()
+        boxes, scores = self.runner.fuse_detect(
+            [d.tensor for d in dec], T, dec[0].sensor_height, t,
+            agent_types=[d.agent_type for d in dec],
+            time_delay=[(dec[0].stamp_ns - d.stamp_ns) / 1e9 for d in dec])
+        times.extend(t)
         return boxes, scores
 
 

@@ -35,16 +35,13 @@ from typing import Any
 
 import numpy as np
 
+from v2x_ahd_ros.strategy import available_strategies, get_strategy
 from v2x_ahd_ros.tools import configure_ros_environment, repo_root
 
 __all__ = ["DemoResult", "build_parser", "main", "run_demo"]
 
-METHODS = ("intermediate", "late", "early", "none")
-PAYLOAD_TYPES = {
-    "intermediate": "v2x_ahd_msgs/msg/CooperativeFeature",
-    "late": "vision_msgs/msg/Detection3DArray",
-    "early": "sensor_msgs/msg/PointCloud2",
-}
+# What one payload message is called in the summary, by the strategy's payload kind.
+PAYLOAD_LABEL = {"feature": "feature", "detections": "boxes", "points": "cloud"}
 HOUSEKEEPING = frozenset({"/rosout", "/parameter_events"})
 
 
@@ -164,8 +161,7 @@ class DemoResult:
                          "  (fusion node's ~/latency_ms)")
         bw = self.bandwidth()
         if "payload_bytes_mean" in bw:
-            what = {"intermediate": "feature", "late": "boxes", "early": "cloud",
-                    "none": "feature"}[self.method]
+            what = PAYLOAD_LABEL.get(get_strategy(self.method).payload.kind, "payload")
             txt = f"{what} msg {bw['payload_bytes_mean'] / 1024:.1f} KiB"
             if "ratio" in bw:
                 txt += (f" vs raw cloud {bw['cloud_bytes_mean'] / 1024:.1f} KiB "
@@ -250,8 +246,9 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
     ego = args.ego or next((a.name for a in agents_info if a.is_vehicle), None)
     if ego is None or ego not in all_names:
         raise ValueError(f"{bag}: ego {args.ego or '(first vehicle)'} not among {all_names}")
-    mode = "intermediate" if args.method == "none" else args.method
-    used = [ego] if args.method == "none" else all_names
+    strategy = get_strategy(args.method)
+    mode = strategy.name
+    used = [ego] if strategy.ego_only else all_names
     used_info = [a for a in agents_info if a.name in used]
     res = DemoResult(bag=bag, checkpoint=ckpt, method=args.method, ego=ego, agents=used,
                      out_bag=out_bag)
@@ -270,7 +267,7 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
         encoder_params={"device": args.device, "threads": int(args.threads)},
         # Ego alone: nobody to wait for (the fusion node would otherwise sit out its window).
         fusion_params={"device": args.device, "threads": max(int(args.threads), 2),
-                       "wait_s": 0.0 if args.method == "none" else float(args.wait_window)})
+                       "wait_s": 0.0 if strategy.ego_only else float(args.wait_window)})
     node_log = _NodeLog(out / "nodes.log", args.verbose)
     ctx = Context()
     rclpy.init(context=ctx, domain_id=args.domain_id,
@@ -305,7 +302,7 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
                     cond.notify_all()
 
         topics = None
-        if args.method == "none":
+        if strategy.ego_only:          # play only what the ego itself needs
             from v2x_ahd_ros.tools.play import BagMessages
             topics = [t for t in BagMessages(bag).topics
                       if t in ("/agents", "/tf", "/tf_static", GT_TOPIC)
@@ -318,7 +315,7 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
         recorder = Recorder(node, out_bag, [det_topic, lat_topic, *context_topics],
                             on_message=on_message)
         # Bytes on the wire: what each encoder shares (its payload topics), measured raw.
-        payload_type = PAYLOAD_TYPES[mode]
+        payload_type = strategy.payload.msg_type
         payload_subs = []
         for spec in specs:
             if not spec.label.startswith("encoder"):
@@ -514,7 +511,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario bag (default bags/sample_test_000, a held-out test scenario)")
     p.add_argument("--checkpoint", type=Path, default=None,
                    help="model checkpoint (default checkpoints/compact.pt)")
-    p.add_argument("--method", choices=METHODS, default="intermediate",
+    p.add_argument("--method", choices=available_strategies(), default="intermediate",
                    help="cooperation: intermediate (features), late (boxes), early (clouds), "
                         "none (ego alone)")
     p.add_argument("--ego", default=None, help="ego agent (default: the first vehicle)")

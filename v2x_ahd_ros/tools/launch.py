@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from v2x_ahd_ros.strategy import available_strategies, get_strategy
 from v2x_ahd_ros.tools import configure_ros_environment, repo_root, ros_environment
 
 __all__ = ["CLEAN_EXIT_CODES", "HOUSEKEEPING_TOPICS", "Launcher", "NodeDied", "NodeSpec",
@@ -311,7 +312,8 @@ def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequenc
                        fusion_params: dict[str, Any] | None = None) -> list[NodeSpec]:
     """Encoder per agent of the bag's agent list + fusion node per ego (default: first vehicle).
 
-    ``only_agents`` restricts the agents launched (the egos are always among them). Parameters
+    ``only_agents`` restricts the agents launched (the egos are always among them; a strategy
+    that fuses the ego alone, ``none``, launches only the egos' encoders). Parameters
     given to the nodes (names of H7's nodes): encoder ``agent_id, agent_type, sensor_height,
     mode, checkpoint``; fusion ``ego_id, mode, checkpoint, agents``; plus the extra dicts.
     """
@@ -327,6 +329,8 @@ def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequenc
     unknown = [e for e in list(egos) + list(only_agents or []) if e not in names]
     if unknown:
         raise ValueError(f"{bag}: agent(s) {unknown} not in the bag's agent list {names}")
+    if get_strategy(mode).ego_only:
+        only_agents = list(egos)
     if only_agents is not None:
         keep = set(only_agents) | set(egos)
         agents = [a for a in agents if a.name in keep]
@@ -359,7 +363,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=Path, required=True, help="model checkpoint (.pt)")
     p.add_argument("--egos", nargs="+", default=[], metavar="AGENT",
                    help="agents that run a fusion node (default: the first vehicle)")
-    p.add_argument("--mode", choices=("intermediate", "late", "early"), default="intermediate")
+    p.add_argument("--mode", choices=available_strategies(), default="intermediate",
+                   help="cooperation strategy of every node (v2x_ahd_ros.strategy)")
     default_params = repo_root() / "config" / "nodes.yaml"
     p.add_argument("--params", type=Path, default=default_params if default_params.is_file()
                    else None, help="ROS parameter file for all nodes (default config/nodes.yaml)")

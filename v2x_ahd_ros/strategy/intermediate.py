@@ -1,0 +1,76 @@
+"""Intermediate fusion (the paper's): every agent shares its compressed BEV feature; the ego
+decompresses, warps, fuses (the model's fusion method) and detects."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from .base import (
+    AgentSweep,
+    Contribution,
+    Payload,
+    Shared,
+    Strategy,
+    register_strategy,
+    time_delays,
+)
+
+
+def wire_cast(model: Any, wire: Any) -> Any:
+    """The wire dtype round trip a feature message applies (torch), so offline numbers equal
+    what the live ego decodes from the messages."""
+    from v2x_ahd_ros.model.compression import wire_dtype
+
+    return wire.to(wire_dtype(model.cfg.compression)).float()
+
+
+def encode_batch(model: Any, points: Any, n_agents: int) -> Any:
+    """Agent stages of ``n_agents`` agents at once + the wire cast: what the ego receives."""
+    from v2x_ahd_ros.model.stages import run_stages
+
+    return wire_cast(model, run_stages(model.agent_stages(n_agents), points).wire)
+
+
+def fuse_batch(model: Any, wire: Any, record_len: Any, T_ego_agent: Any,
+               agent_types: Any = None) -> list[Any]:
+    """Ego stages on received wire maps (offline: no latency, time delay 0)."""
+    from v2x_ahd_ros.model.stages import EgoInput, run_stages
+
+    return run_stages(model.ego_stages(), EgoInput(wire, record_len, T_ego_agent, agent_types))
+
+
+@register_strategy
+class IntermediateStrategy(Strategy):
+    name = "intermediate"
+    payload = Payload("feature", "v2x_ahd_msgs/msg/CooperativeFeature", "feature", False)
+    agent_warmup = ("encode",)
+    ego_warmup = ("fuse",)
+
+    def share(self, runner: Any, sweep: AgentSweep, spec: Any, timings: Any = None) -> Shared:
+        from v2x_ahd_ros.features import ENCODING_DENSE, ENCODING_SPARSE_COO, encode_feature
+
+        fmap = runner.encode(sweep.points, sweep.sensor_height, timings)
+        # A fusion method that selects the shared cells (agent_select) zeroes the others: the
+        # sparse encoding then carries only the shared cells.
+        selective = bool(getattr(runner.model, "shares_selectively", False))
+        return Shared(feature=encode_feature(
+            fmap, spec, agent_id=sweep.agent_id, agent_type=sweep.agent_type,
+            stamp_ns=sweep.stamp_ns, frame_id=sweep.frame_id, T_map_sensor=sweep.T_map_sensor,
+            sensor_height=sweep.sensor_height, sequence=sweep.sequence,
+            world_frame_id=sweep.world_frame_id,
+            encoding=ENCODING_SPARSE_COO if selective else ENCODING_DENSE))
+
+    def combine(self, runner: Any, cfg: Any, group: Sequence[Contribution], T_ego: np.ndarray,
+                ego_sensor_height: float, timings: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        # The ego's feature carries its own sensor height: that is the frame's normalization.
+        return runner.fuse_detect([c.payload for c in group], T_ego, group[0].sensor_height,
+                                  timings, agent_types=[c.agent_type for c in group],
+                                  time_delay=time_delays(group))
+
+    def detect_batch(self, model: Any, batch: Any) -> list[Any]:
+        rl = batch.record_len.to(model.anchors.device)
+        wire = encode_batch(model, batch.points, int(rl.sum()))
+        return fuse_batch(model, wire, rl, batch.T_ego_agent, getattr(batch, "agent_types", None))
