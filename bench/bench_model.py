@@ -90,9 +90,12 @@ def bench_config(path: Path, bag: Path, repeats: int, train_iters: int) -> list[
         dec = model.compressor.decompress(wire.half())
         T = batch.T_ego_agent
         rows.append(("warp", fmt(timed(lambda: warp_to_ego(dec, T, cfg.grid), repeats))))
-        rows.append(("fusion (regroup + MSA)", fmt(timed(
-            lambda: model.fusion(dec, batch.record_len, T, cfg.grid, model.stride), repeats))))
-        fused = model.fusion(dec, batch.record_len, T, cfg.grid, model.stride)
+        from v2x_ahd_ros.model.fusion import FusionInput
+
+        fin = FusionInput.build(dec, batch.record_len, T, cfg.grid, model.stride,
+                                batch.agent_types)
+        rows.append(("fusion (regroup + MSA)", fmt(timed(lambda: model.fusion(fin), repeats))))
+        fused = model.fusion(fin)
         rows.append(("head", fmt(timed(lambda: model.head(fused), repeats))))
         ho = model.head(fused)
         rows.append(("decode+nms", fmt(timed(lambda: model.predict(ho), repeats))))

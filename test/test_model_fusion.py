@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -138,3 +140,106 @@ def test_msa_backward_reaches_every_projection(msa):
     for name, p in msa.named_parameters():
         assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
     assert float(x.grad[1].abs().sum()) > 0
+
+
+# -- registry: one config dataclass per method, read by config.py ----------------------------
+def test_every_method_brings_its_own_config_and_aliases_resolve():
+    from v2x_ahd_ros.model.fusion import fusion_aliases, fusion_class, fusion_config_class
+    from v2x_ahd_ros.model.fusion.msa import MSAConfig
+
+    assert fusion_config_class("msa") is MSAConfig
+    assert fusion_class("fcooper") is fusion_class("max")
+    assert fusion_aliases()["fcooper"] == "max" and "fcooper" not in available_fusions()
+    assert FusionConfig(method="fcooper").params == FusionConfig(method="max").params
+    for name in available_fusions():
+        cls = fusion_config_class(name)
+        assert dataclasses.is_dataclass(cls) and cls.__dataclass_params__.frozen, name
+        cfg = FusionConfig(method=name)                        # defaults usable
+        assert isinstance(cfg.params, cls)
+        assert FusionConfig.from_flat(cfg.to_flat()) == cfg    # flat YAML round trip
+    with pytest.raises(ConfigError, match="fusion.method.*'nope'.*msa.*aliases: fcooper = max"):
+        fusion_config_class("nope")
+
+
+def test_unknown_key_names_the_method_and_its_keys():
+    with pytest.raises(ConfigError) as e:
+        FusionConfig.from_flat({"method": "max", "dim": 64})
+    msg = str(e.value)
+    assert "fusion.dim" in msg and "'max'" in msg and "method" in msg
+    with pytest.raises(ConfigError) as e:
+        FusionConfig.of("msa", hedas=3)
+    msg = str(e.value)
+    assert "fusion.hedas" in msg and "'msa'" in msg and "dim, head_dim, heads" in msg
+    with pytest.raises(ConfigError, match="params: fusion method 'max' takes a NoParams"):
+        FusionConfig(method="max", params=FusionConfig.of("msa").params)
+
+
+def test_dead_keys_are_dropped_with_a_warning():
+    with pytest.warns(UserWarning, match="fusion.(comm_range|max_agents)"):
+        cfg = FusionConfig.from_flat({"method": "msa", "dim": 32, "comm_range": 70.0,
+                                      "max_agents": 5})
+    assert cfg == FusionConfig.of("msa", dim=32) and "comm_range" not in cfg.to_flat()
+
+
+# -- the hooks: agent_select on the agent side, auxiliary losses in training -----------------
+@pytest.fixture()
+def hooked_method():
+    """A registered method with both optional hooks (removed from the registry afterwards)."""
+    from v2x_ahd_ros.model.fusion import _REGISTRY, FusionOutput, register_fusion
+    from v2x_ahd_ros.model.fusion.base import FusionBase
+
+    @dataclasses.dataclass(frozen=True)
+    class HookConfig:
+        keep_x_above: float = 0.0
+
+    @register_fusion("test_hooks", config=HookConfig)
+    class HookFusion(FusionBase):
+        def __init__(self, in_channels, cfg):
+            super().__init__(in_channels, cfg)
+            self.scale = torch.nn.Parameter(torch.ones(()))
+
+        def agent_select(self, feature):
+            shared = torch.zeros_like(feature[:, :1], dtype=torch.bool)
+            shared[..., feature.shape[-1] // 2:] = True          # the front half only
+            return feature * shared, shared
+
+        def forward(self, inp):
+            x, mask = self.warp_and_regroup(inp)
+            fused = self.scale * x.amax(dim=1)
+            return FusionOutput(fused, {"types": inp.agent_types.float().mean() * 0 + 0.5})
+
+    yield "test_hooks"
+    _REGISTRY.pop("test_hooks")
+
+
+def test_agent_select_and_aux_losses_reach_the_model(hooked_method):
+    from v2x_ahd_ros.data.dataset import collate
+    from v2x_ahd_ros.model.detector import V2XAHD
+    from v2x_ahd_ros.model.stages import run_stages
+    from v2x_ahd_ros.runtime.testing import tiny_config
+
+    cfg = dataclasses.replace(tiny_config(), fusion=FusionConfig(method=hooked_method))
+    torch.manual_seed(0)
+    model = V2XAHD(cfg)
+    assert model.shares_selectively and not model.splits_warp
+    names = [s.name for s in model.agent_stages(1)]
+    assert names == ["pillars", "encoder", "compress", "select"]
+    assert [s.name for s in model.ego_stages()] == ["decode", "fuse", "head", "postprocess"]
+    g = cfg.grid
+    pts = torch.tensor([[0.0, x, 0.0, -1.0, 0.5] for x in np.linspace(g.x_range[0] + 1,
+                                                                       g.x_range[1] - 1, 40)],
+                       dtype=torch.float32)
+    model.eval()
+    with torch.no_grad():
+        st = run_stages(model.agent_stages(1), pts)
+    w = st.wire.shape[-1]
+    assert st.shared is not None and bool(st.shared[..., w // 2:].all())
+    assert float(st.wire[..., : w // 2].abs().sum()) == 0          # unshared cells are zero
+    from test_model_detector import random_sample
+
+    model.train()
+    rng = np.random.default_rng(0)
+    out = model(collate([random_sample(rng, 2, (8, 4))]))
+    assert float(out.losses["fusion_types"]) == pytest.approx(0.5)
+    base = cfg.loss.lambda_det * out.losses["det"] + cfg.loss.lambda_kd * out.losses["kd"]
+    assert float(out.total.detach()) == pytest.approx(float(base.detach()) + 0.5, rel=1e-6)

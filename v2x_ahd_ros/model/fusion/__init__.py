@@ -57,17 +57,24 @@ def register_fusion(name: str, config: type = NoParams, aliases: tuple[str, ...]
 
 
 def available_fusions() -> list[str]:
-    """Registered names and aliases, sorted."""
-    return sorted([*_REGISTRY, *_ALIASES])
+    """Registered method names, sorted (aliases not repeated: see ``fusion_aliases``)."""
+    return sorted(_REGISTRY)
+
+
+def fusion_aliases() -> dict[str, str]:
+    """alias -> registered name (e.g. ``fcooper`` -> ``max``)."""
+    return dict(sorted(_ALIASES.items()))
 
 
 def _entry(name: str) -> tuple[type[FusionBase], type]:
     try:
         return _REGISTRY[_ALIASES.get(name, name)]
     except KeyError:
+        aliases = ", ".join(f"{a} = {n}" for a, n in fusion_aliases().items())
         raise ConfigError(
             f"fusion.method: unknown fusion method {name!r} "
-            f"(valid: {', '.join(available_fusions())})"
+            f"(valid: {', '.join(available_fusions())}" + (f"; aliases: {aliases})" if aliases
+                                                           else ")")
         ) from None
 
 
@@ -94,5 +101,5 @@ from . import max as _max  # noqa: E402,F401  (registers "max", alias "fcooper")
 from . import msa as _msa  # noqa: E402,F401  (registers "msa")
 
 __all__ = ["FusionBase", "FusionInput", "FusionOutput", "NoParams", "agent_slots",
-           "available_fusions", "build_fusion", "fused_map", "fusion_class",
+           "available_fusions", "build_fusion", "fused_map", "fusion_aliases", "fusion_class",
            "fusion_config_class", "regroup", "register_fusion", "ungroup"]
