@@ -11,11 +11,15 @@
   ros__parameters:
     # agent name, e.g. cav_0, rsu_0 [required]
     agent_id: ""
+    # managed node: configure and activate itself at start (plain use); false: wait in
+    # unconfigured for a lifecycle manager (what v2x-ahd-launch does by default)
+    autostart: true
     # 0 vehicle, 1 infrastructure (goes into the feature message) [0..1]
     agent_type: 0
     # m above ground; points get z += sensor_height - ref_sensor_height before the model [0..100]
     sensor_height: 1.8
-    # what the agent shares (docs/nodes.md, fusion modes) [intermediate | late | early]
+    # cooperation strategy: what the agent shares (docs/nodes.md, fusion modes) [early |
+    # intermediate | late | none]
     mode: intermediate
     # v2x_ahd/1 checkpoint; required unless mode: early
     checkpoint: ""
@@ -80,8 +84,11 @@
   ros__parameters:
     # ego agent, e.g. cav_0 [required]
     ego_id: ""
-    # must match the encoders [intermediate | late | early]
+    # cooperation strategy; must match the encoders' [early | intermediate | late | none]
     mode: intermediate
+    # managed node: configure and activate itself at start (plain use); false: wait in
+    # unconfigured for a lifecycle manager (what v2x-ahd-launch does by default)
+    autostart: true
     # v2x_ahd/1 checkpoint, required in every mode (model; grid and head thresholds in late mode)
     # [required]
     checkpoint: ""

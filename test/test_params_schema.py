@@ -111,7 +111,7 @@ def test_bad_params_file_problems_are_all_reported(tmp_path: Path) -> None:
     text = "\n".join(errors)
     assert "unknown parameter 'pose_tolerence_s'" in text
     assert "'pose_wait_s' must be double, got int 1 (write it with a decimal point)" in text
-    assert "'mode' = 'hybrid' is not one of intermediate, late, early" in text
+    assert "'mode' = 'hybrid' is not one of early, intermediate, late, none" in text
     assert "'qos_depth' = 0 is outside [1, 10000]" in text
     assert "'max_points' must be integer, got float" in text
     assert "/cav_0/fusion_node: 'comm_range' = -5.0 is outside [0, 10000]" in text

@@ -28,14 +28,16 @@ from rclpy.exceptions import (
     ParameterUninitializedException,
 )
 from rclpy.executors import ExternalShutdownException
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
 
-__all__ = ["declare_params", "declare_schema", "descriptor_of", "diagnostic_array", "guarded",
-           "now_ns", "reliable_qos", "run_node", "sensor_qos", "stamp_ns", "watch_params"]
+__all__ = ["ManagedNode", "declare_params", "declare_schema", "descriptor_of",
+           "diagnostic_array", "guarded", "now_ns", "reliable_qos", "run_node", "sensor_qos",
+           "stamp_ns", "watch_params"]
 
 _ROS_TYPES = {"bool": Parameter.Type.BOOL, "integer": Parameter.Type.INTEGER,
               "double": Parameter.Type.DOUBLE, "string": Parameter.Type.STRING,
@@ -147,6 +149,130 @@ def declare_params(node: Node, defaults: dict[str, Any]) -> dict[str, Any]:
         else:
             out[name] = node.declare_parameter(name, default).value
     return out
+
+
+class ManagedNode(LifecycleNode):
+    """A lifecycle (managed) node around a runtime core; subclasses fill in the resources.
+
+    Parameters are declared (with descriptors, from ``schema``) in the constructor, as ROS 2
+    managed nodes do. The transitions:
+
+    * configure: :meth:`build` (load the checkpoint, make the core, the publishers,
+      subscriptions and timers); an exception is logged and fails the transition, leaving the
+      node unconfigured with nothing half-built;
+    * activate / deactivate: inputs are processed and outputs published only while active
+      (lifecycle publishers; callbacks also check :attr:`active`); inputs seen while inactive
+      are counted as ``count/ignored_inactive``;
+    * cleanup / shutdown / error: :meth:`release` (destroy what ``build`` made, drop the model).
+
+    ``autostart`` (a parameter) runs configure + activate in the constructor, for plain use; a
+    failing configure then stops the node (``run_node`` exits 2 with the reason).
+    """
+
+    schema: type = type(None)         # the runtime/params.py dataclass of the node
+    node_name: str = "node"
+    label: str = "node"
+
+    def __init__(self, name: str | None = None) -> None:
+        super().__init__(name or self.node_name)
+        self.values = declare_schema(self, self.schema)
+        self.active = False
+        self.configured = False
+        self._made: list[Any] = []            # entities built by configure, released by cleanup
+        self.config_error = ""
+        self.setup()
+        if getattr(self.values, "autostart", False):
+            if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                raise RuntimeError(f"configure failed: {self.config_error}")
+            self.trigger_activate()
+
+    # -- for subclasses -------------------------------------------------------------------------
+    def setup(self) -> None:
+        """Constructor work after the parameters are declared (validation, diagnostics)."""
+
+    def build(self) -> str:
+        """Create the resources; returns a one-line description for the log."""
+        raise NotImplementedError
+
+    def release(self) -> None:
+        """Destroy what :meth:`build` created (called on cleanup, shutdown, error, failure)."""
+        for ent in reversed(self._made):
+            kind, obj = ent
+            if kind == "pub":
+                self.destroy_lifecycle_publisher(obj)
+            elif kind == "sub":
+                self.destroy_subscription(obj)
+            elif kind == "timer":
+                self.destroy_timer(obj)
+            elif kind == "client":
+                self.destroy_client(obj)
+        self._made = []
+        self.configured = False
+
+    def publisher(self, msg_type: type, topic: str, qos: Any) -> Any:
+        pub = self.create_lifecycle_publisher(msg_type, topic, qos)
+        self._made.append(("pub", pub))
+        return pub
+
+    def subscription(self, msg_type: type, topic: str, callback: Callable[[Any], None],
+                     qos: Any, **kw: Any) -> Any:
+        sub = self.create_subscription(msg_type, topic, callback, qos, **kw)
+        self._made.append(("sub", sub))
+        return sub
+
+    def timer(self, period_s: float, callback: Callable[[], None]) -> Any:
+        t = self.create_timer(period_s, callback)
+        self._made.append(("timer", t))
+        return t
+
+    # -- transitions ----------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            what = self.build()
+        except Exception as exc:  # noqa: BLE001 - any failure fails the transition, logged
+            self.config_error = f"{type(exc).__name__}: {exc}"
+            self.get_logger().error(f"{self.label}: configure failed: {self.config_error}")
+            self.release()
+            return TransitionCallbackReturn.FAILURE
+        self.configured = True
+        self.get_logger().info(f"{self.label}: configured ({what})")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        ret = super().on_activate(state)        # enables the lifecycle publishers
+        self.active = ret == TransitionCallbackReturn.SUCCESS
+        self.get_logger().info(f"{self.label}: activated")
+        return ret
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        ret = super().on_deactivate(state)
+        self.get_logger().info(f"{self.label}: deactivated")
+        return ret
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.release()
+        self.get_logger().info(f"{self.label}: cleaned up")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        self.release()
+        self.get_logger().info(f"{self.label}: shut down")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        self.release()
+        self.get_logger().error(f"{self.label}: error in a transition; resources released")
+        return TransitionCallbackReturn.SUCCESS
+
+    def inactive_input(self) -> bool:
+        """True (and counted) when an input arrives while the node is not active."""
+        if self.active:
+            return False
+        self.diag.count("ignored_inactive")
+        return True
 
 
 def guarded(method: Callable[..., None]) -> Callable[..., None]:

@@ -1,9 +1,20 @@
 """encoder_node: one per vehicle / roadside unit. Cloud + pose -> what the agent shares.
 
-Subscribes ``points_topic`` (PointCloud2, sensor-data QoS, keep last ``qos_depth``) and the pose
-(``pose_source: pose`` -> PoseStamped on ``pose_topic``; ``tf`` -> TFMessage on ``tf_topic``,
-``world_frame_id`` -> ``frame_id``). Publishes the payload of its cooperation strategy
-(``mode``; ``v2x_ahd_ros.strategy``: message type and topic suffix are the strategy's):
+A managed (lifecycle) node (``nodes.ManagedNode``): configure loads the checkpoint and makes the
+core, publishers and subscriptions; it publishes only while active; cleanup releases it all.
+Parameters: ``runtime/params.py`` ``EncoderNodeParams`` (declared with descriptors).
+
+Subscribes ``points_topic`` (PointCloud2, sensor-data QoS, keep last ``qos_depth``) and the pose:
+
+* ``pose_source: pose``: PoseStamped on ``pose_topic`` (in ``world_frame``);
+* ``pose_source: tf``: ``tf_topic`` (volatile) and ``tf_static_topic`` (transient local) into a
+  :class:`v2x_ahd_ros.tf.TfBuffer`; for each cloud the chain ``world_frame`` -> ``sensor_frame``
+  (e.g. map -> odom -> base_link -> lidar) is looked up at the cloud's stamp (interpolated
+  between /tf stamps). A cloud whose chain is not available yet waits (re-tried on every tf
+  message) up to ``pose_wait_s``, then is dropped (``missing_pose``, with the tf error counted
+  under its reason, e.g. ``count/tf_extrapolation``).
+
+Publishes the payload of its cooperation strategy (``mode``; ``v2x_ahd_ros.strategy``):
 
 * intermediate / none: ``/<agent>/feature`` (v2x_ahd_msgs/CooperativeFeature);
 * late: ``/<agent>/detections_local`` (vision_msgs/Detection3DArray, sensor frame) +
@@ -22,16 +33,16 @@ from __future__ import annotations
 
 import array
 import sys
+import time
 from typing import Any
 
 from geometry_msgs.msg import PoseStamped
-from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Float64
 
 from v2x_ahd_ros.geometry import pose_to_matrix, set_pose
 from v2x_ahd_ros.nodes import (
-    declare_params,
+    ManagedNode,
     diagnostic_array,
     guarded,
     now_ns,
@@ -39,95 +50,121 @@ from v2x_ahd_ros.nodes import (
     run_node,
     sensor_qos,
     stamp_ns,
+    watch_params,
 )
 from v2x_ahd_ros.pointcloud import PointCloudError, cloud_to_xyzi, xyzi_to_cloud_fields
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
 from v2x_ahd_ros.runtime.encoder_core import EncoderCore, EncoderOutput, EncoderParams
+from v2x_ahd_ros.runtime.params import EncoderNodeParams
 from v2x_ahd_ros.strategy import get_strategy
+from v2x_ahd_ros.tf import TfBuffer, TfError
 
-DEFAULTS = {
-    "agent_id": "", "agent_type": 0, "sensor_height": 1.8, "mode": "intermediate",
-    "checkpoint": "", "device": "auto", "threads": 1,
-    "points_topic": "", "pose_source": "pose", "pose_topic": "", "tf_topic": "/tf",
-    "frame_id": "", "world_frame_id": "map",
-    "feature_topic": "", "detections_topic": "", "shared_points_topic": "",
-    "shared_pose_topic": "",
-    "qos_depth": 1, "pose_qos_depth": 50, "out_qos_depth": 5,
-    "max_points": 200000, "pose_tolerance_s": 0.02, "pose_wait_s": 0.2,
-    "future_tolerance_s": 0.5, "poll_period_s": 0.05, "diagnostics_period_s": 1.0,
-    "warn_period_s": 2.0,
-}
+# Clouds waiting for their tf chain, at most (as the core's max_pending: bounded memory even
+# when the node clock stands still).
+MAX_TF_WAITING = 16
 
 
-class EncoderNode(Node):
-    def __init__(self) -> None:
-        super().__init__("encoder_node")
-        p = declare_params(self, DEFAULTS)
-        agent = p["agent_id"]
-        if not agent:
+class EncoderNode(ManagedNode):
+    schema = EncoderNodeParams
+    label = "encoder"
+    node_name = "encoder_node"
+
+    def setup(self) -> None:
+        v = self.values
+        if not v.agent_id:
             raise ValueError("parameter agent_id is required (e.g. -p agent_id:=cav_1)")
-        params = EncoderParams(
-            agent_id=agent, agent_type=int(p["agent_type"]),
-            sensor_height=float(p["sensor_height"]), mode=p["mode"], frame_id=p["frame_id"],
-            world_frame_id=p["world_frame_id"], max_points=int(p["max_points"]),
-            pose_tolerance_s=float(p["pose_tolerance_s"]), pose_wait_s=float(p["pose_wait_s"]),
-            future_tolerance_s=float(p["future_tolerance_s"]))
-        self.diag = Diagnostics(agent, self.get_logger().warning, float(p["warn_period_s"]))
+        self.strategy = get_strategy(v.mode)      # unknown mode: fails listing the valid ones
+        if self.strategy.agent_needs_model and not v.checkpoint:
+            raise ValueError(f"mode '{v.mode}' needs the checkpoint parameter")
+        self.label = f"encoder {v.agent_id}"
+        self.params = EncoderParams(
+            agent_id=v.agent_id, agent_type=v.agent_type, sensor_height=v.sensor_height,
+            mode=v.mode, frame_id=v.sensor_frame, world_frame_id=v.world_frame,
+            max_points=v.max_points, pose_tolerance_s=v.pose_tolerance_s,
+            pose_wait_s=v.pose_wait_s, future_tolerance_s=v.future_tolerance_s)
+        self.diag = Diagnostics(v.agent_id, self.get_logger().warning, v.warn_period_s)
+        self.core: EncoderCore | None = None
+        self.tf: TfBuffer | None = None
+        self._tf_listener: Any = None
+        self._tf_waiting: dict[int, tuple[float, str, str]] = {}   # stamp -> (since, why, text)
+        watch_params(self, self.schema, self.values, self._apply)
+
+    def _apply(self, name: str, value: Any) -> None:
+        """A changeable parameter was set: the core reads it from its params at once."""
+        field = {s.name: s.core_field for s in _specs()}.get(name)
+        if field:
+            setattr(self.params, field, value)
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def build(self) -> str:
+        v, agent = self.values, self.values.agent_id
         runner = None
-        self.strategy = get_strategy(params.mode)
         if self.strategy.agent_needs_model:
-            if not p["checkpoint"]:
-                raise ValueError(f"mode '{params.mode}' needs the checkpoint parameter")
             from v2x_ahd_ros.runtime.model_runner import ModelRunner
 
-            runner = ModelRunner.from_checkpoint(p["checkpoint"], device=p["device"],
-                                                 threads=int(p["threads"]) or None)
-        self.core = EncoderCore(params, runner, self.diag)
+            runner = ModelRunner.from_checkpoint(v.checkpoint, device=v.device,
+                                                 threads=int(v.threads) or None)
+        self.core = EncoderCore(self.params, runner, self.diag)
         if runner is not None:
             runner.warmup(self.strategy.agent_warmup)
-        self.p = p
-        self.params = params
-        out_q = reliable_qos(p["out_qos_depth"])
+        out_q = reliable_qos(v.out_qos_depth)
         payload = self.strategy.payload
         # One message converter per payload kind (the strategy names the kind).
-        msg_cls, topic_param, self._to_msg = {
-            "feature": (self._feature_class(), "feature_topic", self._feature_msg),
-            "detections": (self._detection_classes()[0], "detections_topic",
+        msg_cls, topic, self._to_msg = {
+            "feature": (self._feature_class(), v.feature_topic, self._feature_msg),
+            "detections": (self._detection_classes()[0], v.detections_topic,
                            self._detections_msg),
-            "points": (PointCloud2, "shared_points_topic", self._cloud_msg),
+            "points": (PointCloud2, v.shared_points_topic, self._cloud_msg),
         }[payload.kind]
-        self.pub_out = self.create_publisher(msg_cls, p[topic_param] or payload.topic(agent),
-                                             out_q)
+        self.pub_out = self.publisher(msg_cls, topic or payload.topic(agent), out_q)
         self.pub_pose = None
         if payload.with_pose:
-            self.pub_pose = self.create_publisher(
-                PoseStamped, p["shared_pose_topic"] or f"/{agent}/shared_pose", out_q)
-        self.pub_time = self.create_publisher(Float64, "~/processing_time_ms", 10)
+            self.pub_pose = self.publisher(PoseStamped, v.shared_pose_topic
+                                           or f"/{agent}/shared_pose", out_q)
+        self.pub_time = self.publisher(Float64, "~/processing_time_ms", 10)
         from diagnostic_msgs.msg import DiagnosticArray
 
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._points_topic = p["points_topic"] or f"/{agent}/lidar/points"
-        self.create_subscription(PointCloud2, self._points_topic, self._on_cloud,
-                                 sensor_qos(p["qos_depth"]))
-        if p["pose_source"] == "pose":
-            self.create_subscription(PoseStamped, p["pose_topic"] or f"/{agent}/pose",
-                                     self._on_pose, reliable_qos(p["pose_qos_depth"]))
-        elif p["pose_source"] == "tf":
-            from tf2_msgs.msg import TFMessage
-
-            self.create_subscription(TFMessage, p["tf_topic"], self._on_tf,
-                                     reliable_qos(p["pose_qos_depth"]))
+        self.pub_diag = self.publisher(DiagnosticArray, "/diagnostics", 10)
+        self._points_topic = v.points_topic or f"/{agent}/lidar/points"
+        self.subscription(PointCloud2, self._points_topic, self._on_cloud,
+                          sensor_qos(v.qos_depth))
+        if v.pose_source == "pose":
+            self.subscription(PoseStamped, v.pose_topic or f"/{agent}/pose", self._on_pose,
+                              reliable_qos(v.pose_qos_depth))
         else:
-            raise ValueError(f"pose_source must be 'pose' or 'tf', got '{p['pose_source']}'")
-        self.create_timer(float(p["poll_period_s"]), self._on_poll)
-        self.create_timer(float(p["diagnostics_period_s"]), self._on_diag)
+            from v2x_ahd_ros.nodes.tf_listener import TfListener
+
+            self.tf = TfBuffer(cache_time_s=v.tf_cache_s,
+                               max_extrapolation_s=v.tf_max_extrapolation_s)
+            self._tf_listener = TfListener(self, self.tf, tf_topic=v.tf_topic,
+                                           static_topic=v.tf_static_topic,
+                                           depth=v.pose_qos_depth, on_update=self._on_tf,
+                                           on_error=self._on_tf_error)
+            self._made += [("sub", s) for s in self._tf_listener.subs]
+        self.timer(v.poll_period_s, self._on_poll)
+        self.timer(v.diagnostics_period_s, self._on_diag)
         dev, mid = (runner.device, runner.model_id) if runner else ("none", "-")
-        self.get_logger().info(f"encoder for '{agent}' ready: mode {params.mode}, device {dev}, "
-                               f"model {mid}")
+        pose = (f"tf {v.world_frame} -> {self.params.frame_id}" if v.pose_source == "tf"
+                else "pose topic")
+        self.get_logger().info(f"encoder for '{agent}' ready: mode {v.mode}, device {dev}, "
+                               f"model {mid}, pose from {pose}")
+        return f"mode {v.mode}, model {mid}, device {dev}"
+
+    def release(self) -> None:
+        super().release()
+        self.core = None             # the model goes with it
+        self.tf, self._tf_listener = None, None
+        self._tf_waiting.clear()
+
+    def on_deactivate(self, state: Any) -> Any:
+        self._tf_waiting.clear()     # clouds waiting for their chain are not processed later
+        return super().on_deactivate(state)
 
     # -- callbacks -----------------------------------------------------------------------------
     @guarded
     def _on_cloud(self, msg: PointCloud2) -> None:
+        if self.inactive_input():
+            return
         stamp = stamp_ns(msg.header.stamp)
         try:
             pts, stats = cloud_to_xyzi(msg)
@@ -135,26 +172,49 @@ class EncoderNode(Node):
             self.diag.drop("malformed_cloud", f"{self.params.agent_id}: cloud at stamp {stamp} "
                                               f"ns on {self._points_topic}: {exc}")
             return
+        if self.tf is not None and not self._tf_pose(stamp):
+            while len(self._tf_waiting) >= MAX_TF_WAITING:
+                del self._tf_waiting[min(self._tf_waiting)]
+            self._tf_waiting.setdefault(stamp, (time.monotonic(), "", ""))
+            self._tf_pose(stamp)          # records why it is not available
         self._publish(self.core.on_cloud(pts, stamp, now_ns(self), msg.header.frame_id,
                                          stats.nonfinite_dropped))
 
+    def _tf_pose(self, stamp: int) -> bool:
+        """Look the chain up at ``stamp``; on success hand the pose to the core (True)."""
+        try:
+            T = self.tf.lookup(self.params.world_frame_id, self.params.frame_id, stamp)
+        except TfError as exc:
+            if stamp in self._tf_waiting:
+                since = self._tf_waiting[stamp][0]
+                self._tf_waiting[stamp] = (since, exc.reason, str(exc))
+            return False
+        self._tf_waiting.pop(stamp, None)
+        self._publish(self.core.on_pose(stamp, T, now_ns(self)))
+        return True
+
+    @guarded
+    def _on_tf(self) -> None:
+        # New transforms: retry the clouds waiting for their chain (oldest first).
+        if self.core is None:
+            return
+        for stamp in sorted(self._tf_waiting):
+            self._tf_pose(stamp)
+
+    def _on_tf_error(self, err: TfError) -> None:
+        self.diag.drop(err.reason, f"{self.params.agent_id}: transform refused: {err}")
+
     @guarded
     def _on_pose(self, msg: PoseStamped) -> None:
-        self._pose(msg.header.frame_id, stamp_ns(msg.header.stamp), msg.pose)
-
-    @guarded
-    def _on_tf(self, msg: Any) -> None:   # tf2_msgs/TFMessage, imported lazily
-        for t in msg.transforms:
-            if t.child_frame_id == self.params.frame_id:
-                self._pose(t.header.frame_id, stamp_ns(t.header.stamp), t.transform)
-
-    def _pose(self, frame_id: str, stamp: int, pose: Any) -> None:
+        if self.inactive_input():
+            return
+        stamp, frame_id = stamp_ns(msg.header.stamp), msg.header.frame_id
         if frame_id and frame_id != self.params.world_frame_id:
             self.diag.drop("pose_frame", f"{self.params.agent_id}: pose at {stamp} ns is in "
                                          f"'{frame_id}', expected '{self.params.world_frame_id}'")
             return
         try:
-            T = pose_to_matrix(pose)
+            T = pose_to_matrix(msg.pose)
         except ValueError as exc:
             self.diag.drop("bad_pose", f"{self.params.agent_id}: pose at {stamp} ns: {exc}")
             return
@@ -162,12 +222,24 @@ class EncoderNode(Node):
 
     @guarded
     def _on_poll(self) -> None:
+        if not self.active:
+            return
+        wait = self.params.pose_wait_s
+        now = time.monotonic()
+        for stamp, (since, reason, text) in list(self._tf_waiting.items()):
+            if now - since > wait:
+                # The core drops the cloud as missing_pose; say why tf could not give it.
+                del self._tf_waiting[stamp]
+                self.diag.note(reason or "tf_lookup", f"{self.params.agent_id}: no transform "
+                               f"for the cloud at {stamp} ns after {wait:.2f} s: {text}")
         self._publish(self.core.poll(now_ns(self)))
 
     @guarded
     def _on_diag(self) -> None:
-        self.pub_diag.publish(diagnostic_array(self, self.diag, self.params.agent_id,
-                                               {"mode": self.params.mode}))
+        extra = {"mode": self.params.mode}
+        if self._tf_listener is not None:
+            extra["tf_frames"] = " ".join(self.tf.frames())
+        self.pub_diag.publish(diagnostic_array(self, self.diag, self.params.agent_id, extra))
 
     # -- outputs -------------------------------------------------------------------------------
     def _feature_class(self) -> type:
@@ -219,6 +291,12 @@ class EncoderNode(Node):
                 set_pose(ps.pose, o.T_map_sensor)
                 self.pub_pose.publish(ps)
             self.pub_time.publish(Float64(data=float(o.processing_ms)))
+
+
+def _specs() -> tuple:
+    from v2x_ahd_ros.runtime.params import schema
+
+    return schema(EncoderNodeParams)
 
 
 def main(args: list[str] | None = None) -> int:

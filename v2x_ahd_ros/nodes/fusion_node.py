@@ -16,6 +16,11 @@ and an undecodable message is a counted drop, not a crash. Outputs: ``/<ego>/det
 ``/<ego>/markers`` (MarkerArray), ``~/latency_ms`` (sweep stamp -> publish, node clock),
 ``~/agents_fused`` (UInt32), ``~/bytes_received`` (UInt64), ``/diagnostics``.
 The logic is in :class:`v2x_ahd_ros.runtime.fusion_core.FusionCore`.
+
+A managed (lifecycle) node (``nodes.ManagedNode``): configure loads the checkpoint (model,
+warm-up) and makes the core, publishers and subscriptions; only an active node fuses and
+publishes; cleanup releases them and the model. Parameters: ``runtime/params.py``
+``FusionNodeParams`` (declared with descriptors; the changeable ones apply at once).
 """
 
 from __future__ import annotations
@@ -25,7 +30,6 @@ import sys
 from typing import Any
 
 from geometry_msgs.msg import Point, PoseStamped
-from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64, UInt32, UInt64
@@ -33,86 +37,101 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from v2x_ahd_ros.geometry import pose_to_matrix
 from v2x_ahd_ros.nodes import (
-    declare_params,
+    ManagedNode,
     diagnostic_array,
     guarded,
     now_ns,
     reliable_qos,
     run_node,
     stamp_ns,
+    watch_params,
 )
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
 from v2x_ahd_ros.runtime.fusion_core import FusionCore, FusionOutput, FusionParams
 from v2x_ahd_ros.runtime.markers import build_marker_array, marker_dicts
+from v2x_ahd_ros.runtime.params import FusionNodeParams
+from v2x_ahd_ros.runtime.params import schema as param_schema
+from v2x_ahd_ros.strategy import get_strategy
 
-DEFAULTS = {
-    "ego_id": "", "mode": "intermediate", "checkpoint": "", "device": "auto", "threads": 1,
-    "agents": [], "discovery_period_s": 1.0,
-    "wait_s": 0.05, "max_age_s": 0.15, "comm_range": 70.0, "max_agents": 5,
-    "future_tolerance_s": 0.5, "ego_sensor_height": 1.8,
-    "detections_topic": "", "markers_topic": "", "marker_lifetime_s": 0.3,
-    "qos_depth": 10, "poll_period_s": 0.01, "diagnostics_period_s": 1.0, "warn_period_s": 2.0,
-}
 _NAME = re.compile(r"^/([A-Za-z][A-Za-z0-9_]*)/([a-z_]+)$")
 
 
-class FusionNode(Node):
-    def __init__(self) -> None:
-        super().__init__("fusion_node")
-        p = declare_params(self, DEFAULTS)
-        ego = p["ego_id"]
-        if not ego:
-            raise ValueError("parameter ego_id is required (e.g. -p ego_id:=cav_0)")
-        if not p["checkpoint"]:
-            raise ValueError("parameter checkpoint is required (model, grid and head config)")
-        from v2x_ahd_ros.runtime.model_runner import ModelRunner
+class FusionNode(ManagedNode):
+    schema = FusionNodeParams
+    label = "fusion"
+    node_name = "fusion_node"
 
-        runner = ModelRunner.from_checkpoint(p["checkpoint"], device=p["device"],
-                                             threads=int(p["threads"]) or None)
-        params = FusionParams(
-            ego_id=ego, mode=p["mode"], agents=tuple(a for a in p["agents"] if a),
-            wait_s=float(p["wait_s"]),
-            max_age_s=float(p["max_age_s"]), comm_range=float(p["comm_range"]),
-            max_agents=int(p["max_agents"]), future_tolerance_s=float(p["future_tolerance_s"]),
-            ego_sensor_height=float(p["ego_sensor_height"]))
-        self.diag = Diagnostics(f"fusion {ego}", self.get_logger().warning,
-                                float(p["warn_period_s"]))
-        self.core = FusionCore(params, runner, self.diag)
-        self.strategy = self.core.strategy
-        runner.warmup(self.strategy.ego_warmup)
-        self.p, self.params = p, params
+    def setup(self) -> None:
+        v = self.values
+        if not v.ego_id:
+            raise ValueError("parameter ego_id is required (e.g. -p ego_id:=cav_0)")
+        if not v.checkpoint:
+            raise ValueError("parameter checkpoint is required (model, grid and head config)")
+        self.strategy = get_strategy(v.mode)      # unknown mode: fails listing the valid ones
+        self.label = f"fusion {v.ego_id}"
+        self.params = FusionParams(
+            ego_id=v.ego_id, mode=v.mode, agents=tuple(a for a in v.agents if a),
+            wait_s=v.wait_s, max_age_s=v.max_age_s, comm_range=v.comm_range,
+            max_agents=v.max_agents, future_tolerance_s=v.future_tolerance_s,
+            ego_sensor_height=v.ego_sensor_height)
+        self.diag = Diagnostics(f"fusion {v.ego_id}", self.get_logger().warning,
+                                v.warn_period_s)
+        self.core: FusionCore | None = None
         from vision_msgs.msg import Detection3D, Detection3DArray, ObjectHypothesisWithPose
 
         self._det_classes = (Detection3DArray, Detection3D, ObjectHypothesisWithPose)
-        self.pub_det = self.create_publisher(Detection3DArray,
-                                             p["detections_topic"] or f"/{ego}/detections", 10)
-        self.pub_markers = self.create_publisher(MarkerArray,
-                                                 p["markers_topic"] or f"/{ego}/markers", 10)
-        self.pub_latency = self.create_publisher(Float64, "~/latency_ms", 10)
-        self.pub_agents = self.create_publisher(UInt32, "~/agents_fused", 10)
-        self.pub_bytes = self.create_publisher(UInt64, "~/bytes_received", 10)
+        self._subscribed: set[str] = set()
+        core_fields = {s.name: s.core_field for s in param_schema(FusionNodeParams)}
+        # A changeable parameter goes to the core's params (read on every frame); the node's
+        # own (marker_lifetime_s) is read from self.values on every publish.
+        watch_params(self, self.schema, self.values,
+                     lambda n, val: core_fields.get(n) and setattr(self.params, core_fields[n],
+                                                                   val))
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def build(self) -> str:
+        from v2x_ahd_ros.runtime.model_runner import ModelRunner
+
+        v, ego = self.values, self.values.ego_id
+        runner = ModelRunner.from_checkpoint(v.checkpoint, device=v.device,
+                                             threads=int(v.threads) or None)
+        self.core = FusionCore(self.params, runner, self.diag)
+        self.strategy = self.core.strategy
+        runner.warmup(self.strategy.ego_warmup)
+        arr_cls = self._det_classes[0]
+        self.pub_det = self.publisher(arr_cls, v.detections_topic or f"/{ego}/detections", 10)
+        self.pub_markers = self.publisher(MarkerArray, v.markers_topic or f"/{ego}/markers", 10)
+        self.pub_latency = self.publisher(Float64, "~/latency_ms", 10)
+        self.pub_agents = self.publisher(UInt32, "~/agents_fused", 10)
+        self.pub_bytes = self.publisher(UInt64, "~/bytes_received", 10)
         from diagnostic_msgs.msg import DiagnosticArray
 
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._subscribed: set[str] = set()
+        self.pub_diag = self.publisher(DiagnosticArray, "/diagnostics", 10)
+        self._subscribed = set()
         # One raw-message reader per payload kind (the strategy names the kind).
         self._payload_sub = {
             "feature": (self._feature_class, self._on_feature),
             "detections": (lambda: self._det_classes[0], self._on_dets),
             "points": (lambda: PointCloud2, self._on_points),
         }[self.strategy.payload.kind]
-        others = [] if self.strategy.ego_only else list(params.agents)
+        others = [] if self.strategy.ego_only else list(self.params.agents)
         for agent in dict.fromkeys([ego, *others]):
             self._subscribe(agent)
         # Discovery runs always: with an agents list, topics of other agents are subscribed too
         # so that their messages show up as unknown_agent drops instead of passing unnoticed.
-        self.create_timer(float(p["discovery_period_s"]), self._discover)
-        self.create_timer(float(p["poll_period_s"]), self._on_poll)
-        self.create_timer(float(p["diagnostics_period_s"]), self._on_diag)
+        self.timer(v.discovery_period_s, self._discover)
+        self.timer(v.poll_period_s, self._on_poll)
+        self.timer(v.diagnostics_period_s, self._on_diag)
         self.get_logger().info(
-            f"fusion for ego '{ego}' ready: mode {params.mode}, agents "
-            f"{list(params.agents) or 'discovered'}, device {runner.device}, "
+            f"fusion for ego '{ego}' ready: mode {v.mode}, agents "
+            f"{list(self.params.agents) or 'discovered'}, device {runner.device}, "
             f"model {runner.model_id}")
+        return f"mode {v.mode}, model {runner.model_id}, device {runner.device}"
+
+    def release(self) -> None:
+        super().release()
+        self.core = None              # the model goes with it
+        self._subscribed = set()
 
     # -- subscriptions -------------------------------------------------------------------------
     @staticmethod
@@ -125,18 +144,18 @@ class FusionNode(Node):
         if agent in self._subscribed:
             return
         self._subscribed.add(agent)
-        q = reliable_qos(self.p["qos_depth"])
+        q = reliable_qos(self.values.qos_depth)
         payload = self.strategy.payload
         msg_cls, callback = self._payload_sub
-        self.create_subscription(msg_cls(), payload.topic(agent),
-                                 lambda b, a=agent, cb=callback: cb(a, b), q, raw=True)
+        self.subscription(msg_cls(), payload.topic(agent),
+                          lambda b, a=agent, cb=callback: cb(a, b), q, raw=True)
         if payload.with_pose:
-            self.create_subscription(PoseStamped, f"/{agent}/shared_pose",
-                                     lambda b, a=agent: self._on_pose(a, b), q, raw=True)
+            self.subscription(PoseStamped, f"/{agent}/shared_pose",
+                              lambda b, a=agent: self._on_pose(a, b), q, raw=True)
 
     @guarded
     def _discover(self) -> None:
-        if self.strategy.ego_only:          # nobody else is fused: nothing to discover
+        if self.core is None or self.strategy.ego_only:   # ego_only: nobody else to discover
             return
         suffix = self.strategy.payload.topic_suffix
         for name, _types in self.get_topic_names_and_types():
@@ -156,6 +175,8 @@ class FusionNode(Node):
     # -- callbacks -----------------------------------------------------------------------------
     @guarded
     def _on_feature(self, agent: str, raw: bytes) -> None:
+        if self.inactive_input():
+            return
         from v2x_ahd_ros.features import FeatureError, fields_from_msg
 
         msg = self._decode(raw, self._feature_class(), agent, "feature")
@@ -171,6 +192,8 @@ class FusionNode(Node):
 
     @guarded
     def _on_dets(self, agent: str, raw: bytes) -> None:
+        if self.inactive_input():
+            return
         from v2x_ahd_ros.bag.detections import detections_to_boxes
 
         msg = self._decode(raw, self._det_classes[0], agent, "detections")
@@ -183,6 +206,8 @@ class FusionNode(Node):
 
     @guarded
     def _on_points(self, agent: str, raw: bytes) -> None:
+        if self.inactive_input():
+            return
         from v2x_ahd_ros.pointcloud import PointCloudError, cloud_to_xyzi
 
         msg = self._decode(raw, PointCloud2, agent, "shared cloud")
@@ -199,6 +224,8 @@ class FusionNode(Node):
 
     @guarded
     def _on_pose(self, agent: str, raw: bytes) -> None:
+        if self.inactive_input():
+            return
         msg = self._decode(raw, PoseStamped, agent, "shared pose")
         if msg is None:
             return
@@ -213,7 +240,8 @@ class FusionNode(Node):
 
     @guarded
     def _on_poll(self) -> None:
-        self._publish(self.core.poll(now_ns(self)))
+        if self.active:
+            self._publish(self.core.poll(now_ns(self)))
 
     @guarded
     def _on_diag(self) -> None:
@@ -232,7 +260,7 @@ class FusionNode(Node):
                 det_cls, hyp_cls))
             self.pub_markers.publish(build_marker_array(
                 marker_dicts(o.boxes, o.scores, frame_id=o.frame_id, stamp_ns=o.stamp_ns,
-                             lifetime_s=float(self.p["marker_lifetime_s"])),
+                             lifetime_s=self.values.marker_lifetime_s),
                 MarkerArray, Marker, Point))
             self.pub_latency.publish(Float64(data=(now_ns(self) - o.stamp_ns) / 1e6))
             self.pub_agents.publish(UInt32(data=len(o.agents)))

@@ -31,6 +31,7 @@ from typing import Any
 
 from v2x_ahd_ros.runtime.encoder_core import EncoderParams
 from v2x_ahd_ros.runtime.fusion_core import FusionParams
+from v2x_ahd_ros.strategy import available_strategies
 
 __all__ = ["BUILTIN_PARAMS", "EncoderNodeParams", "FusionNodeParams", "ParamSpec", "SCHEMAS",
            "check_params_file", "check_value", "check_values", "core_param", "markdown_table",
@@ -82,7 +83,8 @@ def core_param(core: type, name: str, description: str, *, read_only: bool = Tru
     return field(default=f.default, metadata=meta)
 
 
-MODES = ("intermediate", "late", "early")
+# The cooperation strategies (strategy/ registry): a new strategy is a new allowed mode.
+MODES = tuple(available_strategies())
 _DEVICE = "`auto` (CUDA when available) | `cpu` | `cuda` | `cuda:N`"
 _PERIOD = (0.001, 3600.0)
 _DEPTH = (1, 10000)
@@ -93,14 +95,17 @@ class EncoderNodeParams:
     """``encoder_node``: one per vehicle / roadside unit (docs/nodes.md)."""
 
     agent_id: str = param("", "agent name, e.g. `cav_0`, `rsu_0`", required=True)
+    autostart: bool = param(True, "managed node: configure and activate itself at start (plain "
+                                  "use); false: wait in unconfigured for a lifecycle manager "
+                                  "(what v2x-ahd-launch does by default)")
     agent_type: int = core_param(EncoderParams, "agent_type",
                                  "0 vehicle, 1 infrastructure (goes into the feature message)",
                                  range=(0, 1))
     sensor_height: float = core_param(
         EncoderParams, "sensor_height", "m above ground; points get `z += sensor_height - "
         "ref_sensor_height` before the model", range=(0.0, 100.0))
-    mode: str = core_param(EncoderParams, "mode", "what the agent shares (docs/nodes.md, "
-                           "fusion modes)", choices=MODES)
+    mode: str = core_param(EncoderParams, "mode", "cooperation strategy: what the agent shares "
+                           "(docs/nodes.md, fusion modes)", choices=MODES)
     checkpoint: str = param("", "`v2x_ahd/1` checkpoint; required unless `mode: early`")
     device: str = param("auto", f"torch device: {_DEVICE}")
     threads: int = param(1, "torch CPU threads (0: torch default); with several nodes on a few "
@@ -154,7 +159,11 @@ class FusionNodeParams:
     """``fusion_node``: on each ego (docs/nodes.md)."""
 
     ego_id: str = param("", "ego agent, e.g. `cav_0`", required=True)
-    mode: str = core_param(FusionParams, "mode", "must match the encoders", choices=MODES)
+    mode: str = core_param(FusionParams, "mode", "cooperation strategy; must match the "
+                           "encoders'", choices=MODES)
+    autostart: bool = param(True, "managed node: configure and activate itself at start (plain "
+                                  "use); false: wait in unconfigured for a lifecycle manager "
+                                  "(what v2x-ahd-launch does by default)")
     checkpoint: str = param("", "`v2x_ahd/1` checkpoint, required in every mode (model; grid and "
                                 "head thresholds in late mode)", required=True)
     device: str = param("auto", f"torch device: {_DEVICE}")
