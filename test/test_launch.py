@@ -259,8 +259,10 @@ def test_launch_cli_real_nodes_sigint_exit_0(tiny_bag_and_ckpt: tuple[Path, Path
 def test_launch_cli_exits_nonzero_when_a_node_dies(tiny_bag_and_ckpt: tuple[Path, Path],
                                                    tmp_path: Path) -> None:
     bag, _ = tiny_bag_and_ckpt
+    # --plain: each node loads its checkpoint at start and dies on failure (the managed default,
+    # where configure fails instead, is tested in test_lifecycle_nodes.py).
     proc = _launch_cli("--bag", str(bag), "--checkpoint", str(tmp_path / "missing.pt"),
-                       domain=_domain(5))
+                       "--plain", domain=_domain(5))
     lines, pump = _pump_until(proc, "[launch] exit codes:", 120)
     try:
         rc = proc.wait(timeout=30)

@@ -4,7 +4,15 @@ Steps: start one encoder node per agent and the ego's fusion node as separate pr
 (:class:`~v2x_ahd_ros.tools.launch.Launcher`); record ``/<ego>/detections`` (and the fusion node's
 latency topic) into an mcap bag with :class:`~v2x_ahd_ros.tools.record.Recorder`; play the bag
 with :class:`~v2x_ahd_ros.tools.play.Player`; stop everything; read the recorded bag back and
-print AP, latency, bandwidth; draw BEV pictures.
+print AP, latency, bandwidth; draw BEV pictures and the evaluator's PR curves; write one mcap
+to look at (``<out>/recording``, :mod:`v2x_ahd_ros.tools.recording`): the scenario's clouds,
+/tf and ground truth (also as markers) with the nodes' detections and markers, all in bag time,
+for Foxglove (``config/foxglove_layout.json``) and rviz2 (``config/v2x_ahd.rviz``).
+``--record-all`` records every topic of the graph into it (features, shared poses...).
+
+Nodes: managed (lifecycle) nodes, brought up by the launcher (configure: checkpoint; activate).
+Marker lifetimes: three sweep periods of the bag (``runtime.markers.lifetime_for_period``), so
+boxes neither blink nor pile up when the recording is played in bag time.
 
 Pacing. By default the player runs in lock-step: it publishes one sweep (every message sharing
 the ego cloud's log time) and waits until that sweep's detections arrive (timeout: counted as
@@ -86,6 +94,9 @@ class DemoResult:
     phases_s: dict[str, float] = field(default_factory=dict)
     out_bag: Path | None = None
     eval_range: list[float] = field(default_factory=list)
+    pr_curves: list[Path] = field(default_factory=list)
+    recording: Any = None                                        # tools.recording.ViewBag
+    marker_lifetime_s: float = 0.0
 
     # -- derived numbers ------------------------------------------------------------------------
     def latency_stats(self) -> dict[str, float]:
@@ -127,7 +138,15 @@ class DemoResult:
             "exit_codes": self.exit_codes, "phases_s": self.phases_s,
             "detections_bag": str(self.out_bag) if self.out_bag else None,
             "eval_range": self.eval_range,
+            "pr_curves": [str(p) for p in self.pr_curves],
+            "marker_lifetime_s": self.marker_lifetime_s,
         }
+        if self.recording is not None:
+            rec = self.recording
+            d["recording"] = {"bag": str(rec.path), "mcap": str(rec.mcap),
+                              "topics": {t: {"type": rec.types[t], "messages": n}
+                                         for t, n in sorted(rec.counts.items())},
+                              "span_ns": list(rec.span_ns)}
         if self.report is not None:
             d["eval"] = self.report.to_dict(curves=False)
         return d
@@ -173,8 +192,16 @@ class DemoResult:
         if self.pictures:
             lines.append(f"{'pictures':<22}{len(self.pictures)} in {self.pictures[0].parent} "
                          f"({self.pictures[0].name} ...)")
+        if self.pr_curves:
+            lines.append(f"{'PR curves':<22}" + ", ".join(str(p) for p in self.pr_curves))
         if self.out_bag is not None:
             lines.append(f"{'detections bag':<22}{self.out_bag}")
+        if self.recording is not None:
+            rec = self.recording
+            lines.append(f"{'recording (mcap)':<22}{rec.mcap}  ({len(rec.counts)} topics, "
+                         f"{sum(rec.counts.values())} messages, bag time)")
+            lines.append(f"{'':<22}Foxglove: open it, import config/foxglove_layout.json; "
+                         "rviz2: -d config/v2x_ahd.rviz")
         ph = self.phases_s
         lines.append(f"{'wall time [s]':<22}total {ph.get('total', 0):.0f} (nodes up "
                      f"{ph.get('nodes_ready', 0):.0f}, play {ph.get('play', 0):.0f}, "
@@ -238,8 +265,8 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
     out_bag = out / "detections"
     if out_bag.exists():          # our own output of a previous run
         shutil.rmtree(out_bag)
-    for old in out.glob("frame_*.png"):
-        old.unlink()
+    for old in [*out.glob("frame_*.png"), out / "pr_curves.png"]:
+        old.unlink(missing_ok=True)
 
     agents_info = BagReader(bag).agents
     all_names = [a.name for a in agents_info]
@@ -253,6 +280,11 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
     res = DemoResult(bag=bag, checkpoint=ckpt, method=args.method, ego=ego, agents=used,
                      out_bag=out_bag)
     grid = _grid_of(ckpt)
+    from v2x_ahd_ros.runtime.markers import lifetime_for_period, sweep_period_s
+
+    ego_info0 = next(a for a in agents_info if a.name == ego)
+    res.marker_lifetime_s = lifetime_for_period(sweep_period_s(
+        _header_stamps(bag, ego_info0.pose_topic)))
     _log(f"bag {bag} (agents {', '.join(all_names)}), ego {ego}, method {args.method}, "
          f"checkpoint {ckpt}, ROS domain {args.domain_id}")
 
@@ -267,7 +299,9 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
         encoder_params={"device": args.device, "threads": int(args.threads)},
         # Ego alone: nobody to wait for (the fusion node would otherwise sit out its window).
         fusion_params={"device": args.device, "threads": max(int(args.threads), 2),
-                       "wait_s": 0.0 if strategy.ego_only else float(args.wait_window)})
+                       "wait_s": 0.0 if strategy.ego_only else float(args.wait_window),
+                       "marker_lifetime_s": res.marker_lifetime_s},
+        managed=not args.plain)
     node_log = _NodeLog(out / "nodes.log", args.verbose)
     ctx = Context()
     rclpy.init(context=ctx, domain_id=args.domain_id,
@@ -288,8 +322,10 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
     try:
         t0 = time.monotonic()
         launcher.start()
-        _log(f"started {len(specs)} nodes; waiting until they are ready "
-             f"(up to {args.ready_timeout:.0f} s)")
+        _log(f"started {len(specs)} nodes; "
+             + ("" if args.plain else "configuring and activating them (lifecycle), ")
+             + f"waiting until they are ready (up to {args.ready_timeout:.0f} s)")
+        launcher.bring_up(timeout=args.ready_timeout)
         launcher.wait_ready(timeout=args.ready_timeout)
         res.phases_s["nodes_ready"] = time.monotonic() - t0
         _log(f"nodes ready after {res.phases_s['nodes_ready']:.1f} s")
@@ -312,7 +348,10 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
         # The output bag holds what `v2x-ahd-eval --detections-bag` needs besides detections.
         context_topics = [t for t in ("/agents", GT_TOPIC, ego_info.pose_topic)
                           if t in player.publishers]
-        recorder = Recorder(node, out_bag, [det_topic, lat_topic, *context_topics],
+        # Also the viewing outputs (markers, counters, diagnostics); --record-all: everything.
+        view_topics = [f"/{ego}/markers", f"/{ego}/fusion_node/agents_fused", "/diagnostics"]
+        recorder = Recorder(node, out_bag, None if args.record_all else
+                            [det_topic, lat_topic, *view_topics, *context_topics],
                             on_message=on_message)
         # Bytes on the wire: what each encoder shares (its payload topics), measured raw.
         payload_type = strategy.payload.msg_type
@@ -431,9 +470,35 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
     ego_h = next(a.sensor_height for a in agents_info if a.name == ego)
     _evaluate(res, bag, out_bag, det_topic, lat_topic, grid, eval_range,
               ego_h - grid.ref_sensor_height, used, args.pictures, out)
+    if res.report is not None:
+        from v2x_ahd_ros.eval.cli import save_pr_curves
+
+        res.pr_curves = save_pr_curves(res.report, out, title=(
+            f"{bag.name}, ego {ego}, method {args.method}: PR curves ({res.report.iou_mode} "
+            f"IoU, {res.report.n_frames} frames)"))
     res.phases_s["evaluate"] = time.monotonic() - t0
+    if args.recording and res.frames_played:
+        from v2x_ahd_ros.tools.recording import write_view_bag
+
+        t0 = time.monotonic()
+        res.recording = write_view_bag(out / "recording", bag, out_bag, agents=used,
+                                       stamps=res.frames_played, wall_of_stamp=published,
+                                       marker_lifetime_s=res.marker_lifetime_s)
+        res.phases_s["recording"] = time.monotonic() - t0
+        _log(f"recording: {res.recording.mcap} ({sum(res.recording.counts.values())} messages)")
     res.phases_s["total"] = time.monotonic() - t_total
     return res
+
+
+def _header_stamps(bag: Path, topic: str) -> list[int]:
+    """Header stamps of one (small, stamped) topic of a bag, e.g. the ego's pose."""
+    from rosbags.highlevel import AnyReader
+
+    from v2x_ahd_ros.tools.play import header_stamp_ns
+
+    with AnyReader([bag]) as r:
+        conns = [c for c in r.connections if c.topic == topic]
+        return [header_stamp_ns(raw) for _c, _t, raw in r.messages(connections=conns)]
 
 
 def _evaluate(res: DemoResult, bag: Path, out_bag: Path, det_topic: str, lat_topic: str,
@@ -542,6 +607,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ROS domain (default: one derived from the process id, so parallel runs "
                         "on one machine do not hear each other)")
     p.add_argument("--verbose", action="store_true", help="print the nodes' INFO output too")
+    p.add_argument("--plain", action="store_true",
+                   help="nodes bring themselves up (no lifecycle management by the launcher)")
+    p.add_argument("--recording", action=argparse.BooleanOptionalAction, default=True,
+                   help="write <out>/recording: one mcap with clouds, /tf, ground truth, "
+                        "detections and markers in bag time (default on)")
+    p.add_argument("--record-all", action="store_true",
+                   help="record every topic of the graph (features, shared poses, ...) into "
+                        "the detections bag and the recording")
     return p
 
 

@@ -5,6 +5,12 @@ One encoder node per agent of the bag's agent list and one fusion node per chose
 environment (FastDDS profile, localhost-only discovery, one domain id). Their output is forwarded
 line by line with a ``[encoder cav_0]`` style prefix.
 
+Managed nodes (default): the nodes are lifecycle nodes; they start unconfigured
+(``autostart:=false``) and :meth:`Launcher.bring_up` takes them all through configure (each
+loads its checkpoint; in parallel) and activate over the lifecycle services
+(``tools/lifecycle.py``); a node whose configure fails stops the launch, naming it. ``--plain``:
+each node configures and activates itself at start (``autostart:=true``), no services used.
+
 Shutdown (SIGINT/SIGTERM to the launcher, or :meth:`Launcher.stop`): SIGINT to every child, wait
 ``grace`` seconds, then SIGTERM, then SIGKILL (this package's nodes first get SIGUSR1, which
 makes them print all threads' tracebacks: a hang at shutdown shows where it is). A child that
@@ -14,6 +20,7 @@ PR_SET_PDEATHSIG so none outlives a killed launcher.
 Library use (the demo):
 
     with Launcher(specs, domain_id=42) as launcher:
+        launcher.bring_up(timeout=120)       # managed nodes: configure + activate
         launcher.wait_ready(timeout=120)
         ...
 """
@@ -70,6 +77,11 @@ class NodeSpec:
     subscribes: tuple[str, ...] = ()             # ... and these are subscribed by it
     listens_to: tuple[str, ...] = ()             # labels of nodes it must subscribe to (links)
     extra_args: tuple[str, ...] = ()             # more --ros-args (e.g. "-r", "in:=/x")
+    managed: bool = False                        # a lifecycle node the launcher brings up
+
+    @property
+    def full_name(self) -> str:
+        return f"{self.namespace.rstrip('/')}/{self.node_name}"
 
     @property
     def dumps_tracebacks(self) -> bool:
@@ -240,6 +252,50 @@ class Launcher:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    # -- managed nodes --------------------------------------------------------------------------
+    def bring_up(self, timeout: float = 120.0,
+                 transitions: Sequence[str] = ("configure", "activate"),
+                 alive: Callable[[], None] | None = None) -> float:
+        """Drive every managed node through ``transitions`` (all nodes of a step in parallel)
+        over the lifecycle services; returns the seconds taken. Raises
+        :class:`~v2x_ahd_ros.tools.lifecycle.LifecycleError` naming the nodes that failed and
+        :class:`NodeDied` if a node exits meanwhile. Nothing to do without managed nodes."""
+        managed = [s for s in self.specs if s.managed]
+        if not managed:
+            return 0.0
+        return self._lifecycle([s.full_name for s in managed], transitions, timeout,
+                               alive or self.check_alive)
+
+    def _lifecycle(self, targets: list[str], transitions: Sequence[str], timeout: float,
+                   alive: Callable[[], None]) -> float:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        from v2x_ahd_ros.tools.lifecycle import drive
+
+        t0 = time.monotonic()
+        # Own context and executor: a caller's graph node may belong to its own executor.
+        context = Context()
+        rclpy.init(context=context, domain_id=int(self.env.get("ROS_DOMAIN_ID", "0")),
+                   signal_handler_options=SignalHandlerOptions.NO)
+        node = rclpy.create_node("v2x_ahd_launch_lifecycle", context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        try:
+            for step in transitions:
+                self.log(f"[launch] lifecycle: {step} ({len(targets)} nodes)")
+                drive(node, targets, [step], timeout=max(1.0, timeout - (time.monotonic() - t0)),
+                      alive=alive, executor=executor)
+        finally:
+            executor.shutdown()
+            node.destroy_node()
+            rclpy.shutdown(context=context)
+        waited = time.monotonic() - t0
+        self.log(f"[launch] lifecycle: {len(targets)} nodes active after {waited:.1f} s")
+        return waited
+
     # -- readiness ------------------------------------------------------------------------------
     def wait_ready(self, timeout: float = 120.0, poll: float = 0.2) -> float:
         """Wait until every node advertises its ``publishes``, subscribes to its ``subscribes``
@@ -309,13 +365,16 @@ def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequenc
                        mode: str = "intermediate", params_file: str | Path | None = None,
                        only_agents: Sequence[str] | None = None,
                        encoder_params: dict[str, Any] | None = None,
-                       fusion_params: dict[str, Any] | None = None) -> list[NodeSpec]:
+                       fusion_params: dict[str, Any] | None = None,
+                       managed: bool = True) -> list[NodeSpec]:
     """Encoder per agent of the bag's agent list + fusion node per ego (default: first vehicle).
 
     ``only_agents`` restricts the agents launched (the egos are always among them; a strategy
     that fuses the ego alone, ``none``, launches only the egos' encoders). Parameters
     given to the nodes (names of H7's nodes): encoder ``agent_id, agent_type, sensor_height,
     mode, checkpoint``; fusion ``ego_id, mode, checkpoint, agents``; plus the extra dicts.
+    ``managed``: the nodes wait unconfigured for :meth:`Launcher.bring_up` (``autostart``
+    false); otherwise they bring themselves up (plain mode).
     """
     from v2x_ahd_ros.bag.reader import BagReader
 
@@ -344,14 +403,15 @@ def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequenc
             node_name="encoder_node", params_file=pfile,
             params={"agent_id": a.name, "agent_type": int(a.agent_type),
                     "sensor_height": float(a.sensor_height), "mode": mode,
-                    "checkpoint": ckpt, **(encoder_params or {})},
-            subscribes=(a.points_topic,)))
+                    "checkpoint": ckpt, "autostart": not managed, **(encoder_params or {})},
+            subscribes=(a.points_topic,), managed=managed))
     for ego in egos:
         specs.append(NodeSpec(
             label=f"fusion {ego}", module=FUSION_MODULE, namespace=f"/{ego}",
             node_name="fusion_node", params_file=pfile,
             params={"ego_id": ego, "mode": mode, "checkpoint": ckpt, "agents": names,
-                    **(fusion_params or {})},
+                    "autostart": not managed, **(fusion_params or {})},
+            managed=managed,
             publishes=(f"/{ego}/detections",),
             listens_to=tuple(f"encoder {n}" for n in names)))
     return specs
@@ -374,6 +434,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "print 'ready'; exit non-zero if they do not come up")
     p.add_argument("--grace", type=float, default=10.0,
                    help="seconds between SIGINT and SIGTERM at shutdown")
+    p.add_argument("--plain", action="store_true",
+                   help="no lifecycle management: every node configures and activates itself "
+                        "at start (default: the launcher drives configure + activate)")
+    p.add_argument("--bring-up-timeout", type=float, default=300.0, metavar="S",
+                   help="seconds for the managed nodes' configure + activate (checkpoint loads)")
     return p
 
 
@@ -383,9 +448,17 @@ def main(argv: list[str] | None = None) -> int:
     if not args.checkpoint.is_file():
         print(f"v2x-ahd-launch: warning: checkpoint {args.checkpoint} does not exist (the nodes "
               "will fail to load it)", file=sys.stderr)
+    if args.params is not None:
+        from v2x_ahd_ros.runtime.params import check_params_file
+
+        problems = check_params_file(args.params)
+        if problems:
+            print(f"v2x-ahd-launch: {args.params} does not match the nodes' parameters:\n  "
+                  + "\n  ".join(problems), file=sys.stderr)
+            return 2
     try:
         specs = node_specs_for_bag(args.bag, args.checkpoint, egos=args.egos, mode=args.mode,
-                                   params_file=args.params)
+                                   params_file=args.params, managed=not args.plain)
     except (OSError, ValueError, RuntimeError) as e:
         print(f"v2x-ahd-launch: {e}", file=sys.stderr)
         return 2
@@ -395,7 +468,9 @@ def main(argv: list[str] | None = None) -> int:
     launcher = Launcher(specs, domain_id=args.domain_id, grace=args.grace)
     try:
         launcher.start()
-        rc = _supervise(launcher, stop, args.wait_ready, len(specs))
+        rc = _bring_up(launcher, stop, args.bring_up_timeout)
+        if rc == 0:
+            rc = _supervise(launcher, stop, args.wait_ready, len(specs))
     finally:
         codes = launcher.stop()
     launcher.log("[launch] exit codes: " + ", ".join(f"{k}={v}" for k, v in codes.items()))
@@ -404,9 +479,37 @@ def main(argv: list[str] | None = None) -> int:
     return rc
 
 
+class _Stopped(Exception):
+    pass
+
+
+def _bring_up(launcher: Launcher, stop: threading.Event, timeout: float) -> int:
+    """Configure + activate the managed nodes; 0, or non-zero when that failed / was stopped."""
+    from v2x_ahd_ros.tools.lifecycle import LifecycleError
+
+    def alive() -> None:
+        launcher.check_alive()
+        if stop.is_set():
+            raise _Stopped
+
+    try:
+        launcher.bring_up(timeout=timeout, alive=alive)
+    except _Stopped:
+        return 0                     # asked to stop during bring-up: a clean stop
+    except NodeDied as e:
+        launcher.log(f"[launch] {e}")
+        return e.returncode or 1
+    except LifecycleError as e:
+        launcher.log(f"[launch] {e}")
+        return 1
+    return 0
+
+
 def _supervise(launcher: Launcher, stop: threading.Event, wait_ready: float | None,
                n_nodes: int) -> int:
     """Run until ``stop`` (0) or until a node dies (its exit code, at least 1)."""
+    if stop.is_set():
+        return 0
     if wait_ready is not None:
         try:
             waited = launcher.wait_ready(timeout=wait_ready)
