@@ -106,7 +106,6 @@ def test_recording_holds_every_topic_in_bag_time(demo_out: Path) -> None:
     # Headerless / wall-clock topics were moved onto bag time too: the whole file spans the
     # played sweeps (plus the processing time after the last one), not the wall clock.
     lo, hi = min(played), max(played)
-    period = (hi - lo) / (N_FRAMES - 1)
     for topic, items in msgs.items():
         for log_time, _m in items:
             assert lo <= log_time <= hi + 60 * NS, (topic, log_time - lo)
