@@ -220,12 +220,14 @@ def test_message_objects_and_refused_entries() -> None:
         buf.set_transform_stamped(Obj(header=None))
 
 
-def test_sample_bag_tf_matches_the_poses() -> None:
-    """Every sweep of the sample bag has map -> <agent>/lidar on /tf; the buffer's lookup at
+@pytest.mark.parametrize("name, n_poses", [("sample_test_000", 25 * 3),
+                                           ("sample_train_000", 15 * 3)])
+def test_sample_bag_tf_matches_the_poses(name: str, n_poses: int) -> None:
+    """Every sweep of the sample bags has map -> <agent>/lidar on /tf; the buffer's lookup at
     the sweep stamp equals the bag's /<agent>/pose, and between sweeps it interpolates."""
     from rosbags.highlevel import AnyReader
 
-    bag = REPO / "bags" / "sample_test_000"
+    bag = REPO / "bags" / name
     buf = TfBuffer(cache_time_s=60.0)
     poses: dict[tuple[str, int], np.ndarray] = {}
     with AnyReader([bag]) as reader:
@@ -237,7 +239,7 @@ def test_sample_bag_tf_matches_the_poses() -> None:
             else:
                 stamp = msg.header.stamp.sec * NS + msg.header.stamp.nanosec
                 poses[(conn.topic.split("/")[1], stamp)] = pose_to_matrix(msg.pose)
-    assert len(poses) == 75
+    assert len(poses) == n_poses
     for (agent, stamp), T in poses.items():
         np.testing.assert_allclose(buf.lookup("map", f"{agent}/lidar", stamp), T, atol=1e-9)
     stamps = sorted(s for a, s in poses if a == "cav_0")
@@ -248,8 +250,9 @@ def test_sample_bag_tf_matches_the_poses() -> None:
     with pytest.raises(ExtrapolationError, match="into the future"):
         buf.lookup("map", "cav_0/lidar", stamps[-1] + NS)
     # Relative pose of two agents = the training view's T_ego_agent.
-    rel = buf.lookup("cav_0/lidar", "rsu_0/lidar", s0)
-    np.testing.assert_allclose(rel, inv_se3(poses[("cav_0", s0)]) @ poses[("rsu_0", s0)],
+    other = sorted({a for a, _ in poses} - {"cav_0"})[-1]
+    rel = buf.lookup("cav_0/lidar", f"{other}/lidar", s0)
+    np.testing.assert_allclose(rel, inv_se3(poses[("cav_0", s0)]) @ poses[(other, s0)],
                                atol=1e-9)
 
 
