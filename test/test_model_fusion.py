@@ -175,7 +175,7 @@ def test_unknown_key_names_the_method_and_its_keys():
 
 
 def test_dead_keys_are_dropped_with_a_warning():
-    with pytest.warns(UserWarning, match="fusion.(comm_range|max_agents)"):
+    with pytest.warns(UserWarning, match="fusion.comm_range, fusion.max_agents: no longer"):
         cfg = FusionConfig.from_flat({"method": "msa", "dim": 32, "comm_range": 70.0,
                                       "max_agents": 5})
     assert cfg == FusionConfig.of("msa", dim=32) and "comm_range" not in cfg.to_flat()

@@ -184,12 +184,12 @@ class FusionConfig:
         method = values.pop("method", cls.method)
         if not isinstance(method, str) or not method:
             raise ConfigError(f"{prefix}.method: must name a registered fusion method")
-        for dead in _DEAD_FUSION_KEYS:
-            if dead in values:
-                values.pop(dead)
-                warnings.warn(f"{prefix}.{dead} is not a fusion setting any more (ignored; "
-                              f"data.{dead} and the fusion node's parameter are the live ones)",
-                              stacklevel=3)
+        dead = [k for k in _DEAD_FUSION_KEYS if values.pop(k, None) is not None]
+        if dead:
+            keys = ", ".join(f"{prefix}.{k}" for k in dead)
+            warnings.warn(f"{keys}: no longer fusion settings, ignored (the live ones are "
+                          f"data.comm_range / data.max_agents and the fusion node's parameters)",
+                          stacklevel=3)
         try:
             params_cls = _fusion_config_class(method)
         except ConfigError as exc:
