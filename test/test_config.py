@@ -46,6 +46,14 @@ def test_compact_inherits_from_paper(tmp_path):
     child.write_text(f"base: {ROOT / 'config/compact.yaml'}\nfusion:\n  heads: 4\n")
     c = load_config(child)
     assert (c.fusion.method, c.fusion.heads, c.fusion.dim) == ("msa", 4, compact.fusion.dim)
+    # A base without `method` means the schema's default (msa): naming msa keeps its keys,
+    # naming another method (file or dotted override) drops them.
+    base = tmp_path / "base.yaml"
+    base.write_text("fusion:\n  dim: 32\n")
+    child.write_text(f"base: {base}\nfusion:\n  method: msa\n  heads: 4\n")
+    assert load_config(child).fusion.params == fusion_config_class("msa")(dim=32, heads=4)
+    c = load_config(base, {"fusion.method": "max"})
+    assert c.fusion.method == "max" and c.fusion.params == fusion_config_class("max")()
 
 
 def test_round_trip_through_plain_dict():

@@ -236,6 +236,12 @@ def test_specs_for_bag(tiny_bag_and_ckpt: tuple[Path, Path]) -> None:
     assert "agents:=[cav_0,rsu_0]" in fus and "mode:=late" in fus and "ego_id:=cav_0" in fus
     with pytest.raises(ValueError, match="not in the bag's agent list"):
         node_specs_for_bag(bag, ckpt, egos=["cav_9"])
+    # The ego alone ("none" strategy): only the ego's encoder is started, fusing nobody else.
+    specs = node_specs_for_bag(bag, ckpt, mode="none")
+    assert [s.label for s in specs] == ["encoder cav_0", "fusion cav_0"]
+    assert "agents:=[cav_0]" in specs[1].command() and "mode:=none" in specs[1].command()
+    with pytest.raises(ValueError, match="valid: early, intermediate, late, none"):
+        node_specs_for_bag(bag, ckpt, mode="mid")
 
 
 def test_launch_cli_real_nodes_sigint_exit_0(tiny_bag_and_ckpt: tuple[Path, Path]) -> None:

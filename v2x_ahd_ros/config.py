@@ -458,14 +458,28 @@ def _build(cls: type, values: dict[str, Any], prefix: str) -> Any:
         raise ConfigError(msg) from None
 
 
-def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+def _schema_default(path: tuple[str, ...]) -> Any:
+    """The schema's default at a dotted path (None where there is none)."""
+    obj: Any = Config()
+    for part in path:
+        obj = getattr(obj, part, None)
+    return obj
+
+
+def _switches_method(section: dict[str, Any], method: Any, path: tuple[str, ...]) -> bool:
+    """True when ``method`` names another method than ``section`` (or the schema default)."""
+    return method != section.get("method", _schema_default((*path, "method")))
+
+
+def _merge(base: dict[str, Any], override: dict[str, Any],
+           path: tuple[str, ...] = ()) -> dict[str, Any]:
     out = dict(base)
     for k, v in override.items():
-        if (isinstance(v, dict) and isinstance(out.get(k), dict)
-                and v.get("method", out[k].get("method")) != out[k].get("method")):
+        if (isinstance(v, dict) and isinstance(out.get(k), dict) and "method" in v
+                and _switches_method(out[k], v["method"], (*path, k))):
             out[k] = v      # another method: the base's settings belong to the old one
         elif isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
+            out[k] = _merge(out[k], v, (*path, k))
         else:
             out[k] = v
     return out
@@ -502,7 +516,7 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Co
         parts = dotted.split(".")
         for p in parts[:-1]:
             node = node.setdefault(p, {})
-        if parts[-1] == "method" and node.get("method", value) != value:
+        if parts[-1] == "method" and _switches_method(node, value, tuple(parts[:-1])):
             node.clear()    # another method: the old method's settings do not apply
         node[parts[-1]] = value
     return config_from_dict(data)
