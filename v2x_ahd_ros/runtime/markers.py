@@ -45,7 +45,7 @@ def lifetime_for_period(period_s: float, frames: float = 3.0) -> float:
     they vanish soon after the detector stops."""
     if not np.isfinite(period_s) or period_s <= 0:
         raise ValueError(f"sweep period must be > 0, got {period_s}")
-    return float(frames * period_s)
+    return round(float(frames * period_s), 9)      # whole nanoseconds
 
 
 def marker_dicts(boxes: np.ndarray, scores: np.ndarray, *, frame_id: str, stamp_ns: int,
