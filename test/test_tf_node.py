@@ -78,7 +78,8 @@ def test_encoder_pose_from_tf_chain(tmp_path) -> None:
         pts[:, 3] = 0.5
         mid = T0 + NS // 20                                       # halfway between the two
         pub_cloud.publish(cloud_msg(pts, mid, "robot/lidar"))
-        probe.spin_until(lambda: len(poses) >= 1, 30.0, "the shared pose", (node,))
+        probe.spin_until(lambda: len(poses) >= 1 and len(clouds) >= 1, 30.0,
+                         "the shared pose and cloud", (node,))
         got = pose_to_matrix(poses[0].pose)
         expect = T_map_odom @ T_of(11.0, 2.0, 0.0, yaw=0.2) @ T_base_lidar
         np.testing.assert_allclose(got, expect, atol=1e-6)

@@ -172,21 +172,23 @@ class EncoderNode(ManagedNode):
             self.diag.drop("malformed_cloud", f"{self.params.agent_id}: cloud at stamp {stamp} "
                                               f"ns on {self._points_topic}: {exc}")
             return
-        if self.tf is not None and not self._tf_pose(stamp):
-            while len(self._tf_waiting) >= MAX_TF_WAITING:
-                del self._tf_waiting[min(self._tf_waiting)]
-            self._tf_waiting.setdefault(stamp, (time.monotonic(), "", ""))
-            self._tf_pose(stamp)          # records why it is not available
+        if self.tf is not None:
+            # The pose first (exact stamp), so the core matches the cloud at once.
+            self._tf_pose(stamp, new_cloud=True)
         self._publish(self.core.on_cloud(pts, stamp, now_ns(self), msg.header.frame_id,
                                          stats.nonfinite_dropped))
 
-    def _tf_pose(self, stamp: int) -> bool:
-        """Look the chain up at ``stamp``; on success hand the pose to the core (True)."""
+    def _tf_pose(self, stamp: int, new_cloud: bool = False) -> bool:
+        """Look the chain up at ``stamp``; on success hand the pose to the core (True). On
+        failure a new cloud is put on the waiting list, with the reason kept for the log."""
         try:
             T = self.tf.lookup(self.params.world_frame_id, self.params.frame_id, stamp)
         except TfError as exc:
-            if stamp in self._tf_waiting:
-                since = self._tf_waiting[stamp][0]
+            if new_cloud:
+                while len(self._tf_waiting) >= MAX_TF_WAITING:
+                    del self._tf_waiting[min(self._tf_waiting)]
+            if new_cloud or stamp in self._tf_waiting:
+                since = self._tf_waiting.get(stamp, (time.monotonic(),))[0]
                 self._tf_waiting[stamp] = (since, exc.reason, str(exc))
             return False
         self._tf_waiting.pop(stamp, None)
