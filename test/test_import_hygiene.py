@@ -21,6 +21,12 @@ NO_ROS = [
     "v2x_ahd_ros.eval.evaluator",
     "v2x_ahd_ros.train.trainer",
     "v2x_ahd_ros.features",
+    "v2x_ahd_ros.strategy",
+    "v2x_ahd_ros.model.inference",
+    "v2x_ahd_ros.runtime.encoder_core",
+    "v2x_ahd_ros.runtime.fusion_core",
+    "v2x_ahd_ros.runtime.model_runner",
+    "v2x_ahd_ros.runtime.profiling",
 ]
 NO_TORCH = [
     "v2x_ahd_ros.config",
@@ -31,6 +37,12 @@ NO_TORCH = [
     "v2x_ahd_ros.sim.scenario",
     "v2x_ahd_ros.data.view",
     "v2x_ahd_ros.eval.evaluator",
+    # The cooperation strategies and the node cores import torch only when they run a model.
+    "v2x_ahd_ros.strategy",
+    "v2x_ahd_ros.runtime.encoder_core",
+    "v2x_ahd_ros.runtime.fusion_core",
+    # Box post-processing is numpy (torch only for torch inputs).
+    "v2x_ahd_ros.model.postprocess",
 ]
 
 
