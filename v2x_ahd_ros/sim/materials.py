@@ -1,0 +1,114 @@
+"""Surface materials as a 905 nm spinning LiDAR sees them.
+
+Every surface the cast can hit carries a :class:`Material`. The table gives, per material:
+
+- ``refl_mean`` / ``refl_spread``: the diffuse reflectance at normal incidence (0-1, the fraction
+  a calibrated sensor reports for a perpendicular Lambertian target) and the spread between
+  *objects* of that material (one draw per primitive, e.g. one paint per car: dark and varied);
+- ``texture_std``: relative per-return variation on one surface (grain, dirt, wear);
+- ``incidence_exp``: intensity ~ refl * cos(incidence) ** exp. 1 is Lambertian; glossy surfaces
+  (car paint, metal) fall off faster because the mirror lobe leaves the sensor; retro-reflectors
+  (plates, lamp reflectors, lane-marking beads) send light back almost regardless of angle;
+- ``pass_prob``: probability that a ray goes through the surface and continues (glass, foliage);
+- ``drop_prob``: extra probability that a hit returns nothing (specular loss on glass/chrome,
+  absorbing black rubber), on top of the sensor's range/intensity-dependent drop.
+
+Values are physical estimates at 905 nm (NIR): vegetation is bright in NIR (chlorophyll's red edge),
+asphalt dark (~0.1), black rubber ~0.03, retro-reflective sheeting saturates the receiver. They are
+the knobs the realism report (sim/realism.py) checks against real sweeps; tune them, never
+per-frame constants.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+__all__ = ["MATERIALS", "Material", "MaterialProps", "draw_object_reflectance", "props_array"]
+
+
+class Material(IntEnum):
+    ASPHALT = 0
+    LANE_MARKING = 1
+    CONCRETE = 2
+    SIDEWALK = 3
+    VEGETATION = 4
+    FOLIAGE = 5
+    BARK = 6
+    CAR_PAINT = 7
+    GLASS = 8
+    TYRE = 9
+    PLATE = 10
+    LIGHT = 11
+    METAL = 12
+    BUILDING = 13
+    CLOTHING = 14
+    SKIN = 15
+    POLE = 16
+
+
+@dataclass(frozen=True)
+class MaterialProps:
+    refl_mean: float
+    refl_spread: float = 0.0
+    texture_std: float = 0.1
+    incidence_exp: float = 1.0
+    pass_prob: float = 0.0
+    drop_prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.refl_mean <= 1 and self.refl_spread >= 0 and self.texture_std >= 0):
+            raise ValueError("material: reflectance must be in [0, 1], spreads >= 0")
+        if not (0 <= self.pass_prob < 1 and 0 <= self.drop_prob < 1 and self.incidence_exp >= 0):
+            raise ValueError("material: probabilities must be in [0, 1), incidence_exp >= 0")
+
+
+MATERIALS: dict[Material, MaterialProps] = {
+    Material.ASPHALT: MaterialProps(0.10, 0.025, 0.25, 1.0),
+    # Glass beads in road paint retro-reflect: bright, weak angle dependence.
+    Material.LANE_MARKING: MaterialProps(0.50, 0.10, 0.20, 0.4),
+    Material.CONCRETE: MaterialProps(0.28, 0.06, 0.20, 1.0),
+    Material.SIDEWALK: MaterialProps(0.22, 0.05, 0.25, 1.0),
+    # Grass / low vegetation: NIR-bright, rough (diffuse), some rays fall through gaps.
+    Material.VEGETATION: MaterialProps(0.40, 0.08, 0.30, 0.8, 0.0, 0.03),
+    Material.FOLIAGE: MaterialProps(0.40, 0.08, 0.35, 0.6, 0.35, 0.05),
+    Material.BARK: MaterialProps(0.22, 0.05, 0.20, 1.0),
+    # Clear coat: glossy, so the diffuse return drops fast off-normal; colour sets the base
+    # (black ~0.04, silver/white ~0.5): the per-car spread is large.
+    Material.CAR_PAINT: MaterialProps(0.14, 0.12, 0.15, 1.6, 0.0, 0.02),
+    # Most rays go through a window (and hit the interior/next surface) or mirror away.
+    Material.GLASS: MaterialProps(0.05, 0.02, 0.30, 2.0, 0.70, 0.60),
+    Material.TYRE: MaterialProps(0.03, 0.01, 0.30, 1.0, 0.0, 0.15),
+    Material.PLATE: MaterialProps(0.95, 0.04, 0.05, 0.2),
+    Material.LIGHT: MaterialProps(0.80, 0.10, 0.10, 0.3),
+    Material.METAL: MaterialProps(0.30, 0.10, 0.20, 2.0, 0.0, 0.08),
+    Material.BUILDING: MaterialProps(0.30, 0.10, 0.20, 1.0),
+    Material.CLOTHING: MaterialProps(0.25, 0.12, 0.20, 1.0),
+    Material.SKIN: MaterialProps(0.45, 0.08, 0.10, 1.0),
+    Material.POLE: MaterialProps(0.30, 0.08, 0.15, 1.2, 0.0, 0.02),
+}
+
+
+def props_array(field_name: str) -> np.ndarray:
+    """One property for every material id as an array, so the cast looks it up vectorized."""
+    out = np.empty(len(Material))
+    for m in Material:
+        out[int(m)] = getattr(MATERIALS[m], field_name)
+    return out
+
+
+def draw_object_reflectance(mat: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One normal-incidence reflectance per primitive/object of material ``mat`` (ints).
+
+    Log-normal around the material's mean (reflectances are positive and right-skewed: most cars
+    are dark, a few are white), clipped to [0.01, 1]."""
+    mat = np.asarray(mat, dtype=np.int64)
+    if mat.size and (mat.min() < 0 or mat.max() >= len(Material)):
+        raise ValueError(f"unknown material id in {np.unique(mat).tolist()}")
+    mean = props_array("refl_mean")[mat]
+    spread = props_array("refl_spread")[mat]
+    sigma = np.sqrt(np.log1p((spread / np.maximum(mean, 1e-6)) ** 2))
+    mu = np.log(np.maximum(mean, 1e-6)) - 0.5 * sigma ** 2
+    return np.clip(np.exp(mu + sigma * rng.standard_normal(mat.shape)), 0.01, 1.0)
