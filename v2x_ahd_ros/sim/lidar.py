@@ -1,10 +1,32 @@
-"""Spinning LiDAR models and vectorized ray casting against a scene of simple primitives.
+"""Spinning LiDAR ray casting against a scene of simple primitives and a ground height field.
 
-Rays are a (beam x azimuth) grid. For every primitive (oriented box, vertical cylinder, sphere)
-the rays that can possibly hit it are found from its angular footprint seen from the sensor (a
-window of azimuth columns x elevation rows), and all (ray, primitive) candidate pairs of a sweep
-are intersected in one batch per primitive type. The nearest hit per ray wins (ground plane
-included), so occlusion is exact: a ray stops at its first surface.
+Rays are a (beam x azimuth) grid (beams from the sensor's elevation table, each with its azimuth
+offset). For every primitive (oriented box, vertical cylinder, sphere) the rays that can possibly
+hit it are found from its angular footprint seen from the sensor (a window of azimuth columns x
+elevation rows), and all (ray, primitive) candidate pairs of a sweep are intersected in one batch
+per primitive type. The nearest hit per ray wins (ground included), so occlusion is exact: a ray
+stops at its first surface, except where a material lets it pass (glass, foliage: ``pass_prob``
+per ray and surface; the ray then goes on to the next surface).
+
+Scene model (all new fields optional; the defaults reproduce the legacy behaviour):
+- ``box_mat / cyl_mat / sph_mat``: a :class:`~v2x_ahd_ros.sim.materials.Material` per primitive
+  (-1 = legacy: the ``*_refl`` value is the reflectance and nothing passes through); with a
+  material the normal-incidence reflectance is ``MATERIALS[m].refl_mean * *_refl_scale``.
+- ``box_owner / cyl_owner / sph_owner``: the object (GT row) a primitive belongs to, -1 static; a
+  multi-part vehicle is several boxes with one owner. ``Sweep.owner`` reports it per point
+  (without owners: the box index for boxes, as ``Sweep.hit``).
+- Wheels are small boxes (material TYRE): the cast has no horizontal cylinders; a box of the
+  wheel's diameter x width is within a few centimetres of a wheel at LiDAR resolution.
+- ``ground``: a :class:`Ground`-like object with ``height(xy) -> (N,)`` and ``material(xy) ->
+  (N,) int`` (and optionally ``normal(xy) -> (N,3)``); None = the plane z = 0 with
+  ``ground_refl``. Rays are intersected with the height field by secant steps on
+  ``f(t) = o_z + d_z t - height(o_xy + d_xy t)`` from the flat-plane guess (slopes and crowns are
+  gentle; kerbs are boxes). Normals come from finite differences where ``normal`` is absent.
+
+Sensor effects are the sensor model's (sim/sensors.py): legacy presets keep today's constant noise,
+uniform dropout and linear intensity fall-off bit for bit; datasheet presets use range-growing
+noise, signal-based drop, calibrated intensity with an offset (zero-intensity returns) and
+quantized range / intensity.
 """
 
 from __future__ import annotations
@@ -12,75 +34,39 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Protocol
 
 import numpy as np
 
-__all__ = ["PRESETS", "Scene", "SensorModel", "Sweep", "cast"]
+from v2x_ahd_ros.sim.materials import Material, props_array
+from v2x_ahd_ros.sim.sensors import DEFAULT_RSU_SENSOR, DEFAULT_VEHICLE_SENSOR, PRESETS, SensorModel
+
+__all__ = ["DEFAULT_RSU_SENSOR", "DEFAULT_VEHICLE_SENSOR", "GROUND", "NONE", "PRESETS", "Ground",
+           "Scene", "SensorModel", "Sweep", "cast"]
 
 GROUND = -2
 NONE = -1
 
-
-@dataclass(frozen=True)
-class SensorModel:
-    """A spinning LiDAR. Beams uniform in elevation between ``fov_down_deg`` and ``fov_up_deg``."""
-
-    name: str = "vehicle32"
-    n_beams: int = 32
-    fov_down_deg: float = -25.0
-    fov_up_deg: float = 15.0
-    azimuth_res_deg: float = 0.2
-    max_range: float = 120.0
-    min_range: float = 1.0
-    range_noise_std: float = 0.02      # m, Gaussian along the ray
-    dropout: float = 0.05              # probability that a return is lost
-    intensity_noise_std: float = 0.03
-    # Real sensors report quantized ranges (2-4 mm) and 8-bit intensity; quantizing also lets
-    # the bag's zstd chunks compress about 2x. 0 disables.
-    xyz_step: float = 1.0 / 256.0
-    intensity_levels: int = 255
-
-    def __post_init__(self) -> None:
-        if self.n_beams < 1 or not self.fov_up_deg > self.fov_down_deg:
-            raise ValueError(f"sensor {self.name}: need n_beams >= 1 and fov_up > fov_down")
-        if not 0 < self.azimuth_res_deg <= 10 or not self.max_range > self.min_range >= 0:
-            raise ValueError(f"sensor {self.name}: bad azimuth resolution or range limits")
-        if not 0 <= self.dropout < 1:
-            raise ValueError(f"sensor {self.name}: dropout must be in [0, 1)")
-
-    @property
-    def n_azimuth(self) -> int:
-        return int(round(360.0 / self.azimuth_res_deg))
-
-    @property
-    def n_rays(self) -> int:
-        return self.n_beams * self.n_azimuth
-
-    def elevations(self) -> np.ndarray:
-        return np.deg2rad(np.linspace(self.fov_down_deg, self.fov_up_deg, self.n_beams))
-
-    def azimuths(self) -> np.ndarray:
-        res = np.deg2rad(self.azimuth_res_deg)
-        return -np.pi + (np.arange(self.n_azimuth) + 0.5) * res
+_REFL_MEAN = props_array("refl_mean")
+_TEXTURE = props_array("texture_std")
+_INC_EXP = props_array("incidence_exp")
+_PASS = props_array("pass_prob")
+_DROP = props_array("drop_prob")
 
 
-PRESETS: dict[str, SensorModel] = {
-    "vehicle32": SensorModel("vehicle32", 32, -25.0, 15.0, 0.2, 120.0),
-    "vehicle64": SensorModel("vehicle64", 64, -25.0, 15.0, 0.2, 120.0),
-    "rsu64": SensorModel("rsu64", 64, -35.0, 10.0, 0.2, 120.0),
-    "rsu128": SensorModel("rsu128", 128, -35.0, 10.0, 0.2, 120.0),
-    # Lighter models for the committed sample bags and fast tests.
-    "vehicle32_lite": SensorModel("vehicle32_lite", 32, -25.0, 15.0, 0.4, 100.0),
-    "rsu64_lite": SensorModel("rsu64_lite", 64, -35.0, 10.0, 0.5, 100.0),
-    "tiny": SensorModel("tiny", 16, -20.0, 10.0, 1.0, 80.0),
-}
+class Ground(Protocol):
+    def height(self, xy: np.ndarray) -> np.ndarray: ...
+
+    def material(self, xy: np.ndarray) -> np.ndarray: ...
 
 
-@lru_cache(maxsize=16)
+@lru_cache(maxsize=32)
 def _directions(sensor: SensorModel) -> np.ndarray:
     """(n_beams * n_azimuth, 3) unit ray directions in the sensor frame, beam-major."""
     el = sensor.elevations()[:, None]
     az = sensor.azimuths()[None, :]
+    if sensor.elevation_table is not None:
+        az = az + sensor.beam_azimuth_offsets()[:, None]
     d = np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az),
                                      np.sin(el)), axis=-1)
     d = d.reshape(-1, 3)
@@ -88,11 +74,21 @@ def _directions(sensor: SensorModel) -> np.ndarray:
     return d
 
 
+@lru_cache(maxsize=32)
+def _fire_times(sensor: SensorModel) -> np.ndarray:
+    """(n_rays,) firing time within the sweep: clockwise from the rear (azimuth +180 deg)."""
+    az = sensor.azimuths()[None, :] + sensor.beam_azimuth_offsets()[:, None]
+    frac = np.mod(np.pi - az, 2 * np.pi) / (2 * np.pi)
+    t = (frac / sensor.rotation_hz).reshape(-1)
+    t.setflags(write=False)
+    return t
+
+
 @dataclass
 class Scene:
-    """Primitives in the map frame; the ground is the plane z = 0.
+    """Primitives in the map frame; the ground is ``ground`` or the plane z = 0.
 
-    ``ground_refl(xy) -> (N,)`` gives the reflectivity of ground hits (road vs. off-road)."""
+    ``ground_refl(xy) -> (N,)`` gives the reflectivity of flat-ground hits (road vs. off-road)."""
 
     boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # x,y,z,l,w,h,yaw
     box_refl: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -100,18 +96,64 @@ class Scene:
     cyl_refl: np.ndarray = field(default_factory=lambda: np.zeros(0))
     spheres: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # cx,cy,cz,r
     sph_refl: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    sph_hit_prob: float = 0.6         # foliage: a ray passes a crown with probability 1 - p
+    sph_hit_prob: float = 0.6         # legacy foliage: a ray passes a crown with 1 - p
     ground_refl: Callable[[np.ndarray], np.ndarray] | None = None
+    box_mat: np.ndarray | None = None
+    cyl_mat: np.ndarray | None = None
+    sph_mat: np.ndarray | None = None
+    box_refl_scale: np.ndarray | None = None
+    cyl_refl_scale: np.ndarray | None = None
+    sph_refl_scale: np.ndarray | None = None
+    box_owner: np.ndarray | None = None
+    cyl_owner: np.ndarray | None = None
+    sph_owner: np.ndarray | None = None
+    ground: Ground | None = None
 
     @property
     def n_prims(self) -> int:
         return len(self.boxes) + len(self.cylinders) + len(self.spheres)
+
+    def _per_prim(self, name: str, n: int, fill: float, dtype: type) -> np.ndarray:
+        v = getattr(self, name)
+        if v is None:
+            return np.full(n, fill, dtype=dtype)
+        v = np.asarray(v, dtype=dtype).reshape(-1)
+        if len(v) != n:
+            raise ValueError(f"scene: {name} has {len(v)} entries for {n} primitives")
+        return v
+
+    def prim_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per primitive (boxes, cylinders, spheres concatenated): material (-1 legacy),
+        reflectance at normal incidence, owner, legacy-refl flag."""
+        nb, nc, ns = len(self.boxes), len(self.cylinders), len(self.spheres)
+        mats, refl, own = [], [], []
+        for pre, n, r in (("box", nb, self.box_refl), ("cyl", nc, self.cyl_refl),
+                          ("sph", ns, self.sph_refl)):
+            m = self._per_prim(f"{pre}_mat", n, -1, np.int64)
+            if m.size and (m.max() >= len(Material) or m.min() < -1):
+                raise ValueError(f"scene: {pre}_mat has unknown material ids")
+            sc = self._per_prim(f"{pre}_refl_scale", n, 1.0, np.float64)
+            base = np.asarray(r, dtype=np.float64).reshape(-1)
+            if len(base) != n:
+                base = np.zeros(n) if len(base) == 0 else base
+                if len(base) != n:
+                    raise ValueError(f"scene: {pre}_refl has {len(base)} entries for {n}")
+            mats.append(m)
+            refl.append(np.where(m >= 0, _REFL_MEAN[np.maximum(m, 0)] * sc, base))
+            own.append(self._per_prim(f"{pre}_owner", n, -1, np.int64))
+        m = np.concatenate(mats)
+        return m, np.concatenate(refl), np.concatenate(own), m < 0
 
 
 @dataclass
 class Sweep:
     points: np.ndarray        # (N, 4) float32, sensor frame
     hit: np.ndarray           # (N,) int64: index into scene.boxes, NONE for other surfaces
+    owner: np.ndarray | None = None     # (N,) int64: object of the primitive hit, -1 static
+    material: np.ndarray | None = None  # (N,) int64: Material (-1: legacy primitive/ground)
+    time: np.ndarray | None = None      # (N,) float32 s since the sweep's start
+    ring: np.ndarray | None = None      # (N,) int64 beam index (0 = lowest)
+    ground: np.ndarray | None = None    # (N,) bool: return from the ground
 
 
 def _windows(sensor: SensorModel, origin: np.ndarray, yaw: float, cxy: np.ndarray,
@@ -129,15 +171,25 @@ def _windows(sensor: SensorModel, origin: np.ndarray, yaw: float, cxy: np.ndarra
     half = np.where(inside, np.pi, np.arcsin(np.clip(rad / np.maximum(d, 1e-9), 0, 1)))
     j0 = np.floor((az - half + np.pi) / res).astype(np.int64) - 1
     ncol = np.minimum(np.ceil(2 * half / res).astype(np.int64) + 3, n_az)
+    if sensor.elevation_table is not None:
+        # Beams with azimuth offsets see a column's primitive from neighbouring columns.
+        extra = int(np.ceil(np.abs(sensor.beam_azimuth_offsets()).max() / res))
+        if extra:
+            j0 = j0 - extra
+            ncol = np.minimum(ncol + 2 * extra, n_az)
     el = sensor.elevations()
     dmin, dmax = np.maximum(d - rad, 0.05), d + rad
     lo = np.minimum(np.arctan2(z0 - origin[2], dmin), np.arctan2(z0 - origin[2], dmax))
     hi = np.maximum(np.arctan2(z1 - origin[2], dmin), np.arctan2(z1 - origin[2], dmax))
     lo = np.where(inside, -np.pi, lo)
     hi = np.where(inside, np.pi, hi)
-    step = (el[-1] - el[0]) / max(len(el) - 1, 1)
-    b0 = np.searchsorted(el, lo - step)
-    b1 = np.searchsorted(el, hi + step)
+    if sensor.elevation_table is None:
+        step = (el[-1] - el[0]) / max(len(el) - 1, 1)
+        b0 = np.searchsorted(el, lo - step)
+        b1 = np.searchsorted(el, hi + step)
+    else:   # non-uniform table: one beam of margin on each side
+        b0 = np.maximum(np.searchsorted(el, lo) - 1, 0)
+        b1 = np.minimum(np.searchsorted(el, hi, side="right") + 1, len(el))
     nb = np.maximum(b1 - b0, 0)
     nb[d - rad > sensor.max_range] = 0
     cnt = ncol * nb
@@ -151,19 +203,23 @@ def _windows(sensor: SensorModel, origin: np.ndarray, yaw: float, cxy: np.ndarra
     return beam * n_az + col, prim
 
 
-def _hit_boxes(o: np.ndarray, dirs: np.ndarray, ray: np.ndarray, prim: np.ndarray,
-               boxes: np.ndarray) -> np.ndarray:
-    """Slab test in each box's frame; entry distance per pair (inf = miss)."""
-    b = boxes[prim]
+def _box_local(o: np.ndarray, d: np.ndarray, b: np.ndarray
+               ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
-    d = dirs[ray]
     ox, oy, oz = o[0] - b[:, 0], o[1] - b[:, 1], o[2] - b[:, 2]
     lox, loy = c * ox + s * oy, -s * ox + c * oy
     ldx, ldy = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    return [lox, loy, oz], [ldx, ldy, d[:, 2]], [b[:, 3], b[:, 4], b[:, 5]]
+
+
+def _hit_boxes(o: np.ndarray, dirs: np.ndarray, ray: np.ndarray, prim: np.ndarray,
+               boxes: np.ndarray) -> np.ndarray:
+    """Slab test in each box's frame; entry distance per pair (inf = miss)."""
+    los, lds, hs = _box_local(o, dirs[ray], boxes[prim])
     with np.errstate(divide="ignore", invalid="ignore"):
         tmin = np.full(len(ray), -np.inf)
         tmax = np.full(len(ray), np.inf)
-        for lo_, ld, h in ((lox, ldx, b[:, 3]), (loy, ldy, b[:, 4]), (oz, d[:, 2], b[:, 5])):
+        for lo_, ld, h in zip(los, lds, hs, strict=True):
             inv = 1.0 / ld
             t1 = (-h / 2 - lo_) * inv
             t2 = (h / 2 - lo_) * inv
@@ -173,10 +229,24 @@ def _hit_boxes(o: np.ndarray, dirs: np.ndarray, ray: np.ndarray, prim: np.ndarra
     return np.where(ok, tmin, np.inf)
 
 
+def _box_cos(o: np.ndarray, d: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """|cos(incidence)| on the face a ray enters (the slab with the latest entry)."""
+    los, lds, hs = _box_local(o, d, b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ent = np.stack([np.minimum((-h / 2 - lo_) / ld, (h / 2 - lo_) / ld)
+                        for lo_, ld, h in zip(los, lds, hs, strict=True)], axis=1)
+    ent = np.nan_to_num(ent, nan=-np.inf)
+    axis = np.argmax(ent, axis=1)
+    return np.abs(np.stack(lds, axis=1)[np.arange(len(d)), axis])
+
+
 def _hit_cylinders(o: np.ndarray, dirs: np.ndarray, ray: np.ndarray, prim: np.ndarray,
                    cyl: np.ndarray) -> np.ndarray:
-    cy = cyl[prim]
-    d = dirs[ray]
+    t_side, t_cap = _cyl_parts(o, dirs[ray], cyl[prim])
+    return np.minimum(t_side, t_cap)
+
+
+def _cyl_parts(o: np.ndarray, d: np.ndarray, cy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ox, oy = o[0] - cy[:, 0], o[1] - cy[:, 1]
     a = d[:, 0] ** 2 + d[:, 1] ** 2
     bq = 2 * (ox * d[:, 0] + oy * d[:, 1])
@@ -189,7 +259,16 @@ def _hit_cylinders(o: np.ndarray, dirs: np.ndarray, ray: np.ndarray, prim: np.nd
         t_cap = (cy[:, 4] - o[2]) / d[:, 2]
         px, py = ox + t_cap * d[:, 0], oy + t_cap * d[:, 1]
         cap = (o[2] > cy[:, 4]) & (d[:, 2] < 0) & (px ** 2 + py ** 2 <= cy[:, 2] ** 2)
-    return np.minimum(np.where(side, t_side, np.inf), np.where(cap, t_cap, np.inf))
+    return np.where(side, t_side, np.inf), np.where(cap, t_cap, np.inf)
+
+
+def _cyl_cos(o: np.ndarray, d: np.ndarray, cy: np.ndarray, t: np.ndarray) -> np.ndarray:
+    t_side, t_cap = _cyl_parts(o, d, cy)
+    px = o[0] + t * d[:, 0] - cy[:, 0]
+    py = o[1] + t * d[:, 1] - cy[:, 1]
+    rn = np.maximum(np.hypot(px, py), 1e-9)
+    side_cos = np.abs(px * d[:, 0] + py * d[:, 1]) / rn
+    return np.where(t_cap < t_side, np.abs(d[:, 2]), side_cos)
 
 
 def _hit_spheres(o: np.ndarray, dirs: np.ndarray, ray: np.ndarray, prim: np.ndarray,
@@ -205,13 +284,63 @@ def _hit_spheres(o: np.ndarray, dirs: np.ndarray, ray: np.ndarray, prim: np.ndar
     return np.where((disc >= 0) & (t > 1e-6), t, np.inf)
 
 
+def _hit_heightfield(o: np.ndarray, dirs: np.ndarray, ground: Ground, t_max: float
+                     ) -> np.ndarray:
+    """Distance to the height field along each ray (inf = none within ``t_max``)."""
+    out = np.full(len(dirs), np.inf)
+    cand = np.flatnonzero(dirs[:, 2] < -1e-4)
+    if len(cand) == 0:
+        return out
+    d = dirs[cand]
+    dz = d[:, 2]
+    h0 = float(np.asarray(ground.height(o[None, :2]), dtype=np.float64).reshape(-1)[0])
+    cap = 2.0 * t_max
+
+    def f(t: np.ndarray) -> np.ndarray:
+        xy = o[None, :2] + d[:, :2] * t[:, None]
+        return o[2] + dz * t - np.asarray(ground.height(xy), dtype=np.float64).reshape(-1)
+
+    ta = np.clip((o[2] - h0) / -dz, 0.0, cap)
+    fa = f(ta)
+    tb = np.clip(ta - fa / dz, 0.0, cap)          # one fixed-point step (ignores the slope)
+    fb = f(tb)
+    for _ in range(4):                            # secant steps: gentle slopes converge fast
+        den = fb - fa
+        safe = np.abs(den) > 1e-12
+        tc = np.where(safe, tb - fb * (tb - ta) / np.where(safe, den, 1.0), tb)
+        tc = np.clip(tc, 0.0, cap)
+        ta, fa = tb, fb
+        tb, fb = tc, f(tc)
+    ok = (np.abs(fb) < 0.02) & (tb > 1e-3) & (tb < cap)
+    out[cand[ok]] = tb[ok]
+    return out
+
+
+def _ground_cos(ground: Ground, xy: np.ndarray, d: np.ndarray) -> np.ndarray:
+    if hasattr(ground, "normal"):
+        n = np.asarray(ground.normal(xy), dtype=np.float64).reshape(-1, 3)
+    else:
+        e = 0.1
+        ex, ey = np.array([e, 0.0]), np.array([0.0, e])
+        gx = (ground.height(xy + ex) - ground.height(xy - ex)) / (2 * e)
+        gy = (ground.height(xy + ey) - ground.height(xy - ey)) / (2 * e)
+        n = np.column_stack([-gx, -gy, np.ones(len(xy))])
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return np.abs((n * d).sum(1))
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
 def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.random.Generator,
          *, exclude_boxes: np.ndarray | None = None,
          exclude_cylinders: np.ndarray | None = None) -> Sweep:
     """One sweep of ``sensor`` at pose ``T_map_sensor`` (rotation about z only) into ``scene``.
 
     ``exclude_*``: indices of primitives the sensor cannot see (its own vehicle or mast).
-    Returns points (N, 4) float32 in the sensor frame and, per point, the box index it hit.
+    Returns points (N, 4) float32 in the sensor frame and, per point, the box index it hit, the
+    owner, material, firing time, ring and a ground flag.
     """
     T = np.asarray(T_map_sensor, dtype=np.float64)
     o = T[:3, 3]
@@ -223,12 +352,25 @@ def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.ra
     dirs[:, 1] = sz * d_s[:, 0] + cz * d_s[:, 1]
     dirs[:, 2] = d_s[:, 2]
     n = len(dirs)
-    with np.errstate(divide="ignore"):
-        t_ground = np.where(dirs[:, 2] < 0, -o[2] / dirs[:, 2], np.inf)
+    if scene.ground is None:
+        with np.errstate(divide="ignore"):
+            t_ground = np.where(dirs[:, 2] < 0, -o[2] / dirs[:, 2], np.inf)
+    else:
+        t_ground = _hit_heightfield(o, dirs, scene.ground, sensor.max_range)
     best = t_ground.copy()
     owner = np.where(np.isfinite(t_ground), GROUND, NONE).astype(np.int64)
 
+    mats, prim_refl, prim_owner, _ = scene.prim_arrays()
     nb, nc = len(scene.boxes), len(scene.cylinders)
+
+    def passes(t: np.ndarray, gid: np.ndarray) -> np.ndarray:
+        """Glass/foliage primitives with a material let some rays through (drawn per pair)."""
+        m = mats[gid]
+        pp = np.where(m >= 0, _PASS[np.maximum(m, 0)], 0.0)
+        if not (pp > 0).any():
+            return t
+        return np.where(rng.random(len(t)) < pp, np.inf, t)
+
     rays, ts, gids = [], [], []
     if nb:
         bx = scene.boxes
@@ -239,7 +381,7 @@ def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.ra
             keep = ~np.isin(p, exclude_boxes)
             r, p = r[keep], p[keep]
         rays.append(r)
-        ts.append(_hit_boxes(o, dirs, r, p, bx))
+        ts.append(passes(_hit_boxes(o, dirs, r, p, bx), p))
         gids.append(p)
     if nc:
         cy = scene.cylinders
@@ -248,15 +390,18 @@ def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.ra
             keep = ~np.isin(p, exclude_cylinders)
             r, p = r[keep], p[keep]
         rays.append(r)
-        ts.append(_hit_cylinders(o, dirs, r, p, cy))
+        ts.append(passes(_hit_cylinders(o, dirs, r, p, cy), p + nb))
         gids.append(p + nb)
     if len(scene.spheres):
         sp = scene.spheres
         r, p = _windows(sensor, o, yaw, sp[:, :2], sp[:, 3], sp[:, 2] - sp[:, 3],
                         sp[:, 2] + sp[:, 3])
         t = _hit_spheres(o, dirs, r, p, sp)
-        # Foliage is porous: some rays pass through a crown.
-        t = np.where(rng.random(len(t)) < scene.sph_hit_prob, t, np.inf)
+        # Foliage is porous: some rays pass through a crown (legacy: sph_hit_prob).
+        m = mats[p + nb + nc]
+        u = rng.random(len(t))
+        keep = np.where(m < 0, u < scene.sph_hit_prob, u >= _PASS[np.maximum(m, 0)])
+        t = np.where(keep, t, np.inf)
         rays.append(r)
         ts.append(t)
         gids.append(p + nb + nc)
@@ -270,32 +415,107 @@ def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.ra
         win = t <= best[ray]
         owner[ray[win]] = gid[win]
 
-    # Sensor effects: range limits, dropout, Gaussian range noise.
     valid = np.isfinite(best) & (best <= sensor.max_range) & (best >= sensor.min_range)
-    valid &= rng.random(n) >= sensor.dropout
+    if not sensor.physics:
+        valid &= rng.random(n) >= sensor.dropout
     idx = np.flatnonzero(valid)
     t = best[idx]
     g = owner[idx]
-    t_noisy = t + rng.normal(0.0, sensor.range_noise_std, len(idx))
-    pts = d_s[idx] * t_noisy[:, None]
-
-    refl = np.empty(len(idx))
     is_g = g == GROUND
+    gi = np.maximum(g, 0)
+    mat = np.where(is_g, -1, mats[gi] if len(mats) else -1).astype(np.int64)
+    refl = np.empty(len(idx))
+    hit_xy = o[None, :2] + dirs[idx[is_g], :2] * t[is_g, None]
     if is_g.any():
-        hit_xy = o[None, :2] + dirs[idx[is_g], :2] * t[is_g, None]
-        refl[is_g] = scene.ground_refl(hit_xy) if scene.ground_refl is not None else 0.2
-    all_refl = np.concatenate([scene.box_refl, scene.cyl_refl, scene.sph_refl])
-    refl[~is_g] = all_refl[g[~is_g]] if len(all_refl) else 0.0
-    # Mild range fall-off plus noise, as real sensors report it.
-    inten = refl * (1.0 - 0.35 * t / sensor.max_range) + rng.normal(
-        0.0, sensor.intensity_noise_std, len(idx))
-    inten = np.clip(inten, 0.0, 1.0)
+        if scene.ground is not None:
+            gm = np.asarray(scene.ground.material(hit_xy), dtype=np.int64).reshape(-1)
+            mat[is_g] = gm
+            refl[is_g] = _REFL_MEAN[gm]
+        else:
+            refl[is_g] = scene.ground_refl(hit_xy) if scene.ground_refl is not None else 0.2
+    refl[~is_g] = prim_refl[g[~is_g]] if len(prim_refl) else 0.0
+
+    if not sensor.physics:
+        pts, inten, keep = _legacy_effects(sensor, d_s, idx, t, refl, mat, rng)
+    else:
+        cos = np.empty(len(idx))
+        cos[is_g] = (_ground_cos(scene.ground, hit_xy, dirs[idx[is_g]])
+                     if scene.ground is not None else np.abs(dirs[idx[is_g], 2]))
+        for lo, hi, kind in ((0, nb, "box"), (nb, nb + nc, "cyl"),
+                             (nb + nc, len(mats), "sph")):
+            sel = np.flatnonzero((g >= lo) & (g < hi))
+            if len(sel) == 0:
+                continue
+            d = dirs[idx[sel]]
+            if kind == "box":
+                cos[sel] = _box_cos(o, d, scene.boxes[g[sel]])
+            elif kind == "cyl":
+                cos[sel] = _cyl_cos(o, d, scene.cylinders[g[sel] - nb], t[sel])
+            else:
+                c = scene.spheres[g[sel] - nb - nc]
+                hp = o[None, :] + d * t[sel, None] - c[:, :3]
+                cos[sel] = np.abs((hp * d).sum(1)) / np.maximum(c[:, 3], 1e-9)
+        pts, inten, keep = _physics_effects(sensor, d_s, idx, t, refl, mat, cos, rng)
+
     if sensor.xyz_step > 0:
         pts = np.round(pts / sensor.xyz_step) * sensor.xyz_step
     if sensor.intensity_levels > 0:
         inten = np.round(inten * sensor.intensity_levels) / sensor.intensity_levels
-    out = np.empty((len(idx), 4), dtype=np.float32)
-    out[:, :3] = pts
-    out[:, 3] = inten
+    out = np.empty((int(keep.sum()), 4), dtype=np.float32)
+    out[:, :3] = pts[keep]
+    out[:, 3] = inten[keep]
+    g, idx, mat = g[keep], idx[keep], mat[keep]
     hit = np.where((g >= 0) & (g < nb), g, NONE)
-    return Sweep(points=out, hit=hit)
+    if scene.box_owner is None and scene.cyl_owner is None and scene.sph_owner is None:
+        own = hit.copy()
+    else:
+        own = np.where(g >= 0, prim_owner[np.maximum(g, 0)] if len(prim_owner) else -1, NONE)
+    return Sweep(points=out, hit=hit, owner=own.astype(np.int64), material=mat,
+                 time=_fire_times(sensor)[idx].astype(np.float32),
+                 ring=idx // sensor.n_azimuth, ground=g == GROUND)
+
+
+def _legacy_effects(sensor: SensorModel, d_s: np.ndarray, idx: np.ndarray, t: np.ndarray,
+                    refl: np.ndarray, mat: np.ndarray, rng: np.random.Generator
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Today's model: constant Gaussian range noise, linear intensity fall-off."""
+    t_noisy = t + rng.normal(0.0, sensor.range_noise_std, len(idx))
+    pts = d_s[idx] * t_noisy[:, None]
+    inten = refl * (1.0 - 0.35 * t / sensor.max_range) + rng.normal(
+        0.0, sensor.intensity_noise_std, len(idx))
+    inten = np.clip(inten, 0.0, 1.0)
+    keep = np.ones(len(idx), dtype=bool)
+    if (mat >= 0).any():   # material drop (glass, chrome) also for legacy sensors
+        keep = rng.random(len(idx)) >= np.where(mat >= 0, _DROP[np.maximum(mat, 0)], 0.0)
+    return pts, inten, keep
+
+
+def _physics_effects(sensor: SensorModel, d_s: np.ndarray, idx: np.ndarray, t: np.ndarray,
+                     refl: np.ndarray, mat: np.ndarray, cos: np.ndarray,
+                     rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Datasheet model: signal-based drop, range-growing noise, calibrated intensity."""
+    m = np.maximum(mat, 0)
+    has = mat >= 0
+    k = np.where(has, _INC_EXP[m], 1.0)
+    tex = np.where(has, _TEXTURE[m], 0.1)
+    # Per-return texture: multiplicative (reflectance stays positive).
+    refl = np.clip(refl * np.exp(tex * rng.standard_normal(len(idx)) - 0.5 * tex ** 2), 0.0, 1.0)
+    cosk = np.clip(cos, 1e-3, 1.0) ** k
+    signal = refl * cosk / np.maximum(t, 0.1) ** 2
+    s50 = 0.1 / sensor.range_10pct ** 2
+    with np.errstate(divide="ignore"):
+        lnr = np.log(np.maximum(signal, 1e-30) / s50)
+    p_det = _sigmoid(lnr / sensor.detect_width) * (1.0 - sensor.dropout)
+    p_det = p_det * (1.0 - np.where(has, _DROP[m], 0.0))
+    keep = rng.random(len(idx)) < p_det
+    # Weak returns are noisier (timing jitter ~ 1/sqrt(SNR)), capped at 3x.
+    snr_fac = np.minimum(1.0 + 0.5 / np.sqrt(np.maximum(signal / s50, 1e-6)), 3.0)
+    sigma = (sensor.range_noise_std + sensor.range_noise_per_m * t) * snr_fac
+    r = t + rng.standard_normal(len(idx)) * sigma
+    if sensor.range_res > 0:
+        r = np.round(r / sensor.range_res) * sensor.range_res
+    pts = d_s[idx] * r[:, None]
+    comp = np.minimum(1.0, (sensor.intensity_range_comp / np.maximum(t, 0.1)) ** 2)
+    inten = sensor.intensity_gain * refl * cosk * comp - sensor.intensity_offset
+    inten = inten + rng.normal(0.0, sensor.intensity_noise_std, len(idx))
+    return pts, np.clip(inten, 0.0, 1.0), keep
