@@ -107,7 +107,21 @@ def main(argv: list[str] | None = None) -> int:
     pb.add_argument("--scenarios", type=int, default=None, help="override scenarios per split")
     pb.add_argument("--frames", type=int, default=None, help="override frames per scenario")
     pb.add_argument("--force", action="store_true")
+    pr = sub.add_parser("realism", help="sensor model vs. real sweeps (bags/README.md)")
+    pr.add_argument("--real", type=Path, required=True, help="KITTI or SUSTechPOINTS folder")
+    pr.add_argument("--sensor", default=None, help="preset (default: the real sensor's)")
+    pr.add_argument("--sim-sweeps", type=int, default=4, help="generated street sweeps")
     a = ap.parse_args(argv)
+    if a.cmd == "realism":
+        from v2x_ahd_ros.sim.realism import report
+
+        try:
+            _, lines = report(a.real, sensor=a.sensor, n_sim=a.sim_sweeps)
+        except (ValueError, OSError) as e:
+            print(f"v2x-ahd-sim: error: {e}", file=sys.stderr)
+            return 2
+        print("\n".join(lines))
+        return 0
 
     try:
         if a.cmd == "generate":
