@@ -36,6 +36,7 @@ __all__ = ["Measure", "RealSweep", "SweepStats", "car_parts", "load_real", "obje
            "report", "sweep_measures", "sweep_stats"]
 
 RANGE_BINS = np.array([0.0, 5.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 80.0, 120.0, 250.0])
+LABEL_MARGIN = 0.05   # m between a labelled object's surface and its box (per side)
 VEHICLE_CLASSES = {"kitti": ("Car",), "sustech": ("Car", "Truck", "Bus")}
 
 
@@ -182,8 +183,9 @@ def car_parts(boxes: np.ndarray, rng: np.random.Generator, owner0: int = 0
     # (u, v, z_lo, z_hi, length, width, material, reflectance scale) per part, over vehicles
     spec = [(zero, zero, z0 + 0.25, belt, L, W, Material.CAR_PAINT, paint),
             (cab_u, zero, belt, z0 + 0.96 * H, cab_l, 0.9 * W, Material.GLASS, one),
-            (cab_u, zero, belt - 0.1, z0 + 0.8 * H, 0.8 * cab_l, 0.75 * W, Material.CLOTHING,
-             one),
+            # dark seats, head-rests, dashboard and pillars fill the cabin behind the glass
+            (cab_u, zero, belt - 0.1, z0 + 0.88 * H, 0.92 * cab_l, 0.84 * W, Material.CLOTHING,
+             0.3 * one),
             (cab_u, zero, z0 + 0.96 * H, z0 + H, cab_l, 0.9 * W, Material.CAR_PAINT, paint)]
     for su in (-1.0, 1.0):
         for sv in (-1.0, 1.0):
@@ -226,7 +228,13 @@ def _object_scene(sw: RealSweep, ground: PlaneGround, vehicle_cls: Sequence[str]
                   rng: np.random.Generator) -> Scene:
     is_veh = np.array([c in vehicle_cls or c in ("Van", "Truck", "Bus") for c in sw.classes],
                       dtype=bool)
-    vb = sw.boxes[is_veh] if len(sw.boxes) else np.zeros((0, 7))
+    vb = sw.boxes[is_veh].copy() if len(sw.boxes) else np.zeros((0, 7))
+    # Annotators draw boxes around the points with a small margin: the real surfaces lie a few
+    # centimetres inside. Model the vehicle inside its label (else range noise pushes about half
+    # of the surface points out of the box being counted).
+    vb[:, 3:5] -= 2 * LABEL_MARGIN
+    vb[:, 5] -= LABEL_MARGIN
+    vb[:, 2] -= LABEL_MARGIN / 2
     p, m, sc, own = car_parts(vb, rng)
     other = sw.boxes[~is_veh] if len(sw.boxes) else np.zeros((0, 7))
     boxes = np.vstack([p, other])

@@ -72,6 +72,7 @@ class SensorModel:
     intensity_offset: float = 0.0
     intensity_range_comp: float = 30.0  # m: the sensor compensates 1/r^2 up to this range
     mount_height: float = 1.8          # m above ground, typical for this sensor
+    beam_gain_spread: float = 0.0      # per-laser intensity gain spread (uncalibrated units)
 
     def __post_init__(self) -> None:
         if self.elevation_table is not None:
@@ -113,6 +114,15 @@ class SensorModel:
         if self.elevation_table is None or self.azimuth_offsets is None:
             return np.zeros(self.n_beams)
         return np.deg2rad(np.asarray(self.azimuth_offsets, dtype=np.float64)[self._order()])
+
+    def beam_gains(self) -> np.ndarray:
+        """(n_beams,) multiplicative intensity gain per laser, fixed per sensor model (a unit's
+        lasers differ: the rings of equal-reflectance ground show it)."""
+        if self.beam_gain_spread <= 0:
+            return np.ones(self.n_beams)
+        rng = np.random.default_rng(list(self.name.encode()))
+        sig = self.beam_gain_spread
+        return np.exp(sig * rng.standard_normal(self.n_beams) - 0.5 * sig ** 2)
 
     def azimuths(self) -> np.ndarray:
         res = np.deg2rad(self.azimuth_res_deg)
@@ -174,9 +184,10 @@ PRESETS: dict[str, SensorModel] = {
     "tiny": SensorModel("tiny", 16, -20.0, 10.0, 1.0, 80.0),
     # Datasheet presets.
     "hdl64e": _table("hdl64e", _hdl64e(), None, 0.1728, 120.0, range_noise_std=0.008,
-                     range_noise_per_m=0.0004, range_res=0.002, range_10pct=50.0,
-                     intensity_levels=100, intensity_gain=1.6, intensity_offset=0.045,
-                     intensity_range_comp=25.0, mount_height=1.73, **_VELODYNE),
+                     range_noise_per_m=0.0004, range_res=0.002, range_10pct=80.0,
+                     intensity_levels=100, intensity_gain=1.6, intensity_offset=0.04,
+                     intensity_range_comp=30.0, mount_height=1.73, beam_gain_spread=0.2,
+                     **_VELODYNE),
     "vlp32c": _table("vlp32c", _VLP32C_EL, _VLP32C_AZ, 0.2, 200.0, range_noise_std=0.01,
                      range_noise_per_m=0.0005, range_res=0.004, range_10pct=80.0,
                      intensity_levels=255, intensity_gain=1.4, intensity_offset=0.03,
