@@ -52,7 +52,7 @@ _TEXTURE = props_array("texture_std")
 _INC_EXP = props_array("incidence_exp")
 _PASS = props_array("pass_prob")
 _DROP = props_array("drop_prob")
-_DIFFUSE = props_array("diffuse_frac")
+_DET_EXP = props_array("detect_exp")
 
 
 class Ground(Protocol):
@@ -501,10 +501,9 @@ def _physics_effects(sensor: SensorModel, d_s: np.ndarray, idx: np.ndarray, t: n
     tex = np.where(has, _TEXTURE[m], 0.1)
     # Per-return texture: multiplicative (reflectance stays positive).
     refl = np.clip(refl * np.exp(tex * rng.standard_normal(len(idx)) - 0.5 * tex ** 2), 0.0, 1.0)
-    fd = np.where(has, _DIFFUSE[m], 0.0)
     cos = np.clip(cos, 1e-3, 1.0)
-    cosk = (1.0 - fd) * cos ** k + fd * cos
-    signal = refl * cosk / np.maximum(t, 0.1) ** 2
+    cosk = cos ** k                                   # reported intensity's angle dependence
+    signal = refl * cos ** np.where(has, _DET_EXP[m], 1.0) / np.maximum(t, 0.1) ** 2
     s50 = 0.1 / sensor.range_10pct ** 2
     with np.errstate(divide="ignore"):
         lnr = np.log(np.maximum(signal, 1e-30) / s50)
@@ -522,4 +521,5 @@ def _physics_effects(sensor: SensorModel, d_s: np.ndarray, idx: np.ndarray, t: n
     gain = sensor.intensity_gain * sensor.beam_gains()[idx // sensor.n_azimuth]
     inten = gain * refl * cosk * comp - sensor.intensity_offset
     inten = inten + rng.normal(0.0, sensor.intensity_noise_std, len(idx))
+    inten = np.where(inten < sensor.intensity_floor, 0.0, inten)
     return pts, np.clip(inten, 0.0, 1.0), keep

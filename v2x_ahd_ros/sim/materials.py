@@ -6,14 +6,15 @@ Every surface the cast can hit carries a :class:`Material`. The table gives, per
   a calibrated sensor reports for a perpendicular Lambertian target) and the spread between
   *objects* of that material (one draw per primitive, e.g. one paint per car: dark and varied);
 - ``texture_std``: relative per-return variation on one surface (grain, dirt, wear);
-- ``incidence_exp`` / ``diffuse_frac``: the return's angle dependence,
-  ``refl * ((1 - diffuse_frac) * cos(inc) ** exp + diffuse_frac * cos(inc))``. Rough surfaces
-  (asphalt, grass, concrete) backscatter almost independently of the angle (small exp; real
-  sweeps show grazing-angle road as bright as facades); glossy ones (car paint, metal) have a
-  narrow lobe (large exp) over a weak Lambertian floor: seen off-normal they return little
-  (detected but dark: KITTI's cars are mostly zero intensity), seen head-on they are bright;
-  retro-reflectors (plates, lamp reflectors, lane-marking beads) return almost regardless of
-  angle;
+- ``incidence_exp``: the *reported intensity* goes as ``cos(incidence) ** incidence_exp``.
+  Rough surfaces (asphalt, grass, concrete) backscatter: a small exponent (real sweeps show
+  road at grazing angles about as bright as facades); glossy ones (car paint, metal) have a
+  narrow mirror lobe (large exponent): head-on bright, off-normal dark (KITTI's cars are mostly
+  zero intensity); retro-reflectors (plates, lamp reflectors, lane-marking beads) return almost
+  regardless of angle;
+- ``detect_exp``: the *detection* signal goes as ``cos(incidence) ** detect_exp`` (1 =
+  Lambertian): a dark, glossy car side is still detected (its diffuse floor) while its reported
+  intensity is zero, and grazing far road drops out;
 - ``pass_prob``: probability that a ray goes through the surface and continues (glass, foliage);
 - ``drop_prob``: extra probability that a hit returns nothing (specular loss on glass/chrome,
   absorbing black rubber), on top of the sensor's range/intensity-dependent drop.
@@ -62,41 +63,40 @@ class MaterialProps:
     incidence_exp: float = 1.0
     pass_prob: float = 0.0
     drop_prob: float = 0.0
-    diffuse_frac: float = 0.0
+    detect_exp: float = 1.0
 
     def __post_init__(self) -> None:
         if not (0 <= self.refl_mean <= 1 and self.refl_spread >= 0 and self.texture_std >= 0):
             raise ValueError("material: reflectance must be in [0, 1], spreads >= 0")
         if not (0 <= self.pass_prob < 1 and 0 <= self.drop_prob < 1 and self.incidence_exp >= 0
-                and 0 <= self.diffuse_frac <= 1):
-            raise ValueError("material: probabilities in [0, 1), incidence_exp >= 0, diffuse_frac "
-                             "in [0, 1]")
+                and self.detect_exp >= 0):
+            raise ValueError("material: probabilities in [0, 1), exponents >= 0")
 
 
 MATERIALS: dict[Material, MaterialProps] = {
-    # (refl_mean, refl_spread, texture_std, incidence_exp, pass_prob, drop_prob, diffuse_frac)
-    Material.ASPHALT: MaterialProps(0.22, 0.04, 0.40, 0.1),
+    # (refl_mean, refl_spread, texture_std, incidence_exp, pass_prob, drop_prob, detect_exp)
+    Material.ASPHALT: MaterialProps(0.22, 0.04, 0.40, 0.3),
     # Glass beads in road paint retro-reflect: bright, weak angle dependence.
-    Material.LANE_MARKING: MaterialProps(0.55, 0.10, 0.20, 0.1),
-    Material.CONCRETE: MaterialProps(0.28, 0.06, 0.25, 0.3),
-    Material.SIDEWALK: MaterialProps(0.25, 0.05, 0.30, 0.2),
+    Material.LANE_MARKING: MaterialProps(0.50, 0.10, 0.20, 0.1, 0.0, 0.0, 0.3),
+    Material.CONCRETE: MaterialProps(0.20, 0.05, 0.25, 0.3),
+    Material.SIDEWALK: MaterialProps(0.20, 0.05, 0.30, 0.3),
     # Grass / low vegetation: NIR-bright, rough (diffuse), some rays fall through gaps.
-    Material.VEGETATION: MaterialProps(0.30, 0.08, 0.35, 0.3, 0.0, 0.03),
-    Material.FOLIAGE: MaterialProps(0.30, 0.08, 0.40, 0.3, 0.35, 0.05),
-    Material.BARK: MaterialProps(0.22, 0.05, 0.25, 0.5),
-    # Clear coat: a narrow mirror lobe over a weak diffuse floor; colour sets the base
-    # (black ~0.03, silver/white ~0.4): the per-car spread is large.
-    Material.CAR_PAINT: MaterialProps(0.10, 0.08, 0.20, 6.0, 0.0, 0.02, 0.5),
+    Material.VEGETATION: MaterialProps(0.22, 0.06, 0.40, 0.3, 0.0, 0.03),
+    Material.FOLIAGE: MaterialProps(0.22, 0.06, 0.45, 0.3, 0.35, 0.05),
+    Material.BARK: MaterialProps(0.15, 0.04, 0.25, 0.5),
+    # Clear coat: a narrow mirror lobe; most cars are dark, a few white (large spread).
+    Material.CAR_PAINT: MaterialProps(0.05, 0.05, 0.30, 6.0, 0.0, 0.02, 1.0),
     # Most rays go through a window (and hit the interior/next surface) or mirror away.
-    Material.GLASS: MaterialProps(0.05, 0.02, 0.30, 8.0, 0.70, 0.60, 0.1),
+    Material.GLASS: MaterialProps(0.05, 0.02, 0.30, 8.0, 0.70, 0.60, 2.0),
     Material.TYRE: MaterialProps(0.03, 0.01, 0.30, 1.0, 0.0, 0.15),
-    Material.PLATE: MaterialProps(0.95, 0.04, 0.05, 0.2),
-    Material.LIGHT: MaterialProps(0.80, 0.10, 0.10, 0.3),
-    Material.METAL: MaterialProps(0.35, 0.10, 0.20, 6.0, 0.0, 0.08, 0.1),
-    Material.BUILDING: MaterialProps(0.25, 0.08, 0.25, 0.3),
+    Material.PLATE: MaterialProps(0.95, 0.04, 0.05, 0.2, 0.0, 0.0, 0.2),
+    Material.LIGHT: MaterialProps(0.80, 0.10, 0.10, 0.3, 0.0, 0.0, 0.3),
+    Material.METAL: MaterialProps(0.35, 0.10, 0.20, 6.0, 0.0, 0.08, 2.0),
+    # Facades mix plaster/brick (0.3-0.5) with dark windows (~0): effective ~0.16.
+    Material.BUILDING: MaterialProps(0.16, 0.06, 0.35, 0.3),
     Material.CLOTHING: MaterialProps(0.25, 0.12, 0.20, 0.5),
     Material.SKIN: MaterialProps(0.45, 0.08, 0.10, 1.0),
-    Material.POLE: MaterialProps(0.30, 0.08, 0.15, 2.0, 0.0, 0.02, 0.3),
+    Material.POLE: MaterialProps(0.20, 0.06, 0.15, 2.0),
 }
 
 

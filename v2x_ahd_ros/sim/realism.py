@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from v2x_ahd_ros.sim.lidar import PRESETS, Scene, SensorModel, cast
-from v2x_ahd_ros.sim.materials import Material, draw_object_reflectance
+from v2x_ahd_ros.sim.materials import MATERIALS, Material, draw_object_reflectance
 
 __all__ = ["Measure", "RealSweep", "SweepStats", "car_parts", "load_real", "object_measures",
            "report", "sweep_measures", "sweep_stats"]
@@ -178,14 +178,15 @@ def car_parts(boxes: np.ndarray, rng: np.random.Generator, owner0: int = 0
     wr = np.where(tall, 0.5, 0.33)                # wheel radius
     cab_l = L * np.where(tall, 0.9, 0.5)
     cab_u = np.where(tall, 0.0, -0.05 * L)
-    paint = draw_object_reflectance(np.full(k, int(Material.CAR_PAINT)), rng) / 0.14
+    paint = draw_object_reflectance(np.full(k, int(Material.CAR_PAINT)), rng) / MATERIALS[
+        Material.CAR_PAINT].refl_mean
     one, zero = np.ones(k), np.zeros(k)
     # (u, v, z_lo, z_hi, length, width, material, reflectance scale) per part, over vehicles
     spec = [(zero, zero, z0 + 0.25, belt, L, W, Material.CAR_PAINT, paint),
             (cab_u, zero, belt, z0 + 0.96 * H, cab_l, 0.9 * W, Material.GLASS, one),
             # dark seats, head-rests, dashboard and pillars fill the cabin behind the glass
             (cab_u, zero, belt - 0.1, z0 + 0.88 * H, 0.92 * cab_l, 0.84 * W, Material.CLOTHING,
-             0.3 * one),
+             0.12 * one),
             (cab_u, zero, z0 + 0.96 * H, z0 + H, cab_l, 0.9 * W, Material.CAR_PAINT, paint)]
     for su in (-1.0, 1.0):
         for sv in (-1.0, 1.0):

@@ -16,9 +16,10 @@ it stays bit-identical) or a *datasheet* model (``physics=True``) with:
   10 % Lambertian target at normal incidence at ``range_10pct`` (the datasheet's "range at 10 %
   reflectivity"); so drop depends on range, incidence and reflectance, never uniform;
 - reported intensity ``gain * refl * cos**k * min(1, (r_comp / r)**2) - offset`` + noise, clipped
-  to [0, 1] and quantized to ``intensity_levels`` (KITTI's export: 100 levels 0.00-0.99; Velodyne /
-  Hesai / Ouster 8-bit: 255). Weak returns fall below the offset: real sweeps' zero-intensity
-  returns (KITTI ~10 %);
+  to [0, 1], values under ``intensity_floor`` reported as 0 (KITTI has 10 % zeros and almost
+  nothing at 0.01-0.02), and quantized to ``intensity_levels`` (KITTI's export: 100 levels,
+  0.00-0.99; Velodyne / Hesai / Ouster 8-bit: 255). Weak returns fall below the offset: real
+  sweeps' zero-intensity returns (KITTI ~10 %);
 - ranges quantized to ``range_res`` (the sensor's distance granularity).
 
 Sources (numbers typed from the manufacturers' published tables): HDL-64E S2 (+2 .. -24.8 deg,
@@ -70,6 +71,7 @@ class SensorModel:
     detect_width: float = 0.5          # width of the detection sigmoid in ln(signal)
     intensity_gain: float = 1.0
     intensity_offset: float = 0.0
+    intensity_floor: float = 0.0       # reported intensities below this read exactly 0
     intensity_range_comp: float = 30.0  # m: the sensor compensates 1/r^2 up to this range
     mount_height: float = 1.8          # m above ground, typical for this sensor
     beam_gain_spread: float = 0.0      # per-laser intensity gain spread (uncalibrated units)
@@ -185,7 +187,8 @@ PRESETS: dict[str, SensorModel] = {
     # Datasheet presets.
     "hdl64e": _table("hdl64e", _hdl64e(), None, 0.1728, 120.0, range_noise_std=0.008,
                      range_noise_per_m=0.0004, range_res=0.002, range_10pct=80.0,
-                     intensity_levels=100, intensity_gain=1.6, intensity_offset=0.04,
+                     intensity_levels=100, intensity_gain=2.2, intensity_offset=0.04,
+                     intensity_floor=0.03,
                      intensity_range_comp=30.0, mount_height=1.73, beam_gain_spread=0.2,
                      **_VELODYNE),
     "vlp32c": _table("vlp32c", _VLP32C_EL, _VLP32C_AZ, 0.2, 200.0, range_noise_std=0.01,
