@@ -38,7 +38,7 @@ from typing import Protocol
 
 import numpy as np
 
-from v2x_ahd_ros.sim.materials import Material, props_array
+from v2x_ahd_ros.sim.materials import MAX_REFL, Material, props_array
 from v2x_ahd_ros.sim.sensors import DEFAULT_RSU_SENSOR, DEFAULT_VEHICLE_SENSOR, PRESETS, SensorModel
 
 __all__ = ["DEFAULT_RSU_SENSOR", "DEFAULT_VEHICLE_SENSOR", "GROUND", "NONE", "PRESETS", "Ground",
@@ -500,7 +500,8 @@ def _physics_effects(sensor: SensorModel, d_s: np.ndarray, idx: np.ndarray, t: n
     k = np.where(has, _INC_EXP[m], 1.0)
     tex = np.where(has, _TEXTURE[m], 0.1)
     # Per-return texture: multiplicative (reflectance stays positive).
-    refl = np.clip(refl * np.exp(tex * rng.standard_normal(len(idx)) - 0.5 * tex ** 2), 0.0, 1.0)
+    refl = np.clip(refl * np.exp(tex * rng.standard_normal(len(idx)) - 0.5 * tex ** 2), 0.0,
+                   MAX_REFL)
     cos = np.clip(cos, 1e-3, 1.0)
     cosk = cos ** k                                   # reported intensity's angle dependence
     signal = refl * cos ** np.where(has, _DET_EXP[m], 1.0) / np.maximum(t, 0.1) ** 2

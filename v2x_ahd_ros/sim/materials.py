@@ -2,9 +2,11 @@
 
 Every surface the cast can hit carries a :class:`Material`. The table gives, per material:
 
-- ``refl_mean`` / ``refl_spread``: the diffuse reflectance at normal incidence (0-1, the fraction
-  a calibrated sensor reports for a perpendicular Lambertian target) and the spread between
-  *objects* of that material (one draw per primitive, e.g. one paint per car: dark and varied);
+- ``refl_mean`` / ``refl_spread``: the reflectance at normal incidence as a Lambertian-equivalent
+  value (0-1 for diffuse surfaces: what a calibrated sensor reports for a perpendicular target;
+  retro-reflectors return far more towards the source than any diffuse surface: above 1) and
+  the spread between *objects* of that material (one draw per primitive, e.g. one paint per
+  car: dark and varied);
 - ``texture_std``: relative per-return variation on one surface (grain, dirt, wear);
 - ``incidence_exp``: the *reported intensity* goes as ``cos(incidence) ** incidence_exp``.
   Rough surfaces (asphalt, grass, concrete) backscatter: a small exponent (real sweeps show
@@ -32,7 +34,11 @@ from enum import IntEnum
 
 import numpy as np
 
-__all__ = ["MATERIALS", "Material", "MaterialProps", "draw_object_reflectance", "props_array"]
+__all__ = ["MATERIALS", "MAX_REFL", "Material", "MaterialProps", "draw_object_reflectance",
+           "props_array"]
+
+
+MAX_REFL = 10.0   # Lambertian-equivalent reflectance of the brightest retro-reflector
 
 
 class Material(IntEnum):
@@ -66,8 +72,9 @@ class MaterialProps:
     detect_exp: float = 1.0
 
     def __post_init__(self) -> None:
-        if not (0 <= self.refl_mean <= 1 and self.refl_spread >= 0 and self.texture_std >= 0):
-            raise ValueError("material: reflectance must be in [0, 1], spreads >= 0")
+        if not (0 <= self.refl_mean <= MAX_REFL and self.refl_spread >= 0
+                and self.texture_std >= 0):
+            raise ValueError(f"material: reflectance must be in [0, {MAX_REFL}], spreads >= 0")
         if not (0 <= self.pass_prob < 1 and 0 <= self.drop_prob < 1 and self.incidence_exp >= 0
                 and self.detect_exp >= 0):
             raise ValueError("material: probabilities in [0, 1), exponents >= 0")
@@ -77,7 +84,7 @@ MATERIALS: dict[Material, MaterialProps] = {
     # (refl_mean, refl_spread, texture_std, incidence_exp, pass_prob, drop_prob, detect_exp)
     Material.ASPHALT: MaterialProps(0.22, 0.04, 0.40, 0.3),
     # Glass beads in road paint retro-reflect: bright, weak angle dependence.
-    Material.LANE_MARKING: MaterialProps(0.50, 0.10, 0.20, 0.1, 0.0, 0.0, 0.3),
+    Material.LANE_MARKING: MaterialProps(0.60, 0.15, 0.25, 0.1, 0.0, 0.0, 0.3),
     Material.CONCRETE: MaterialProps(0.20, 0.05, 0.25, 0.3),
     Material.SIDEWALK: MaterialProps(0.20, 0.05, 0.30, 0.3),
     # Grass / low vegetation: NIR-bright, rough (diffuse), some rays fall through gaps.
@@ -89,8 +96,9 @@ MATERIALS: dict[Material, MaterialProps] = {
     # Most rays go through a window (and hit the interior/next surface) or mirror away.
     Material.GLASS: MaterialProps(0.05, 0.02, 0.30, 8.0, 0.70, 0.60, 2.0),
     Material.TYRE: MaterialProps(0.03, 0.01, 0.30, 1.0, 0.0, 0.15),
-    Material.PLATE: MaterialProps(0.95, 0.04, 0.05, 0.2, 0.0, 0.0, 0.2),
-    Material.LIGHT: MaterialProps(0.80, 0.10, 0.10, 0.3, 0.0, 0.0, 0.3),
+    # Retro-reflective sheeting / lamp reflex reflectors (saturate most receivers).
+    Material.PLATE: MaterialProps(5.0, 1.0, 0.10, 0.2, 0.0, 0.0, 0.2),
+    Material.LIGHT: MaterialProps(2.5, 1.0, 0.15, 0.3, 0.0, 0.0, 0.3),
     Material.METAL: MaterialProps(0.35, 0.10, 0.20, 6.0, 0.0, 0.08, 2.0),
     # Facades mix plaster/brick (0.3-0.5) with dark windows (~0): effective ~0.16.
     Material.BUILDING: MaterialProps(0.16, 0.06, 0.35, 0.3),
@@ -112,7 +120,7 @@ def draw_object_reflectance(mat: np.ndarray, rng: np.random.Generator) -> np.nda
     """One normal-incidence reflectance per primitive/object of material ``mat`` (ints).
 
     Log-normal around the material's mean (reflectances are positive and right-skewed: most cars
-    are dark, a few are white), clipped to [0.01, 1]."""
+    are dark, a few are white), clipped to [0.01, MAX_REFL]."""
     mat = np.asarray(mat, dtype=np.int64)
     if mat.size and (mat.min() < 0 or mat.max() >= len(Material)):
         raise ValueError(f"unknown material id in {np.unique(mat).tolist()}")
@@ -120,4 +128,4 @@ def draw_object_reflectance(mat: np.ndarray, rng: np.random.Generator) -> np.nda
     spread = props_array("refl_spread")[mat]
     sigma = np.sqrt(np.log1p((spread / np.maximum(mean, 1e-6)) ** 2))
     mu = np.log(np.maximum(mean, 1e-6)) - 0.5 * sigma ** 2
-    return np.clip(np.exp(mu + sigma * rng.standard_normal(mat.shape)), 0.01, 1.0)
+    return np.clip(np.exp(mu + sigma * rng.standard_normal(mat.shape)), 0.01, MAX_REFL)
