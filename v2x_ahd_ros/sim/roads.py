@@ -45,6 +45,13 @@ class RoadNetwork:
     junction_half: float        # half size of the junction box (0 for a straight road)
     road_rects: np.ndarray      # (R, 5) cx, cy, length, width, yaw of the paved surface
     centre: np.ndarray          # (2,) junction centre (origin)
+    parking: float = 0.0        # width of the parking strip along each kerb (generator 2)
+    median: float = 0.0         # width of the median between the two directions
+
+    @property
+    def lanes_half(self) -> float:
+        """Half width of the driven lanes (median included, parking strips excluded)."""
+        return float(self.lanes_per_dir * self.lane_width + self.median / 2)
 
     def __post_init__(self) -> None:
         offs, s_all, x_all, y_all, h_all = [], [], [], [], []
@@ -127,8 +134,11 @@ def _route(parts: list[np.ndarray], arm_in: int, s_stop: float, turn: str,
 
 
 def build_network(layout: str, rng: np.random.Generator, *,
-                  arm_length: float = 170.0) -> RoadNetwork:
-    """Draw a road network of the given layout type (geometry drawn from ``rng``)."""
+                  arm_length: float = 170.0, parking: float = 0.0) -> RoadNetwork:
+    """Draw a road network of the given layout type (geometry drawn from ``rng``).
+
+    ``parking`` (m) widens the paved surface by a parking strip along each kerb; it draws
+    nothing from ``rng``, so a seed's lanes and routes are the same with or without it."""
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}; valid: {', '.join(LAYOUTS)}")
     lane_w = float(rng.uniform(3.2, 3.75))
@@ -147,9 +157,9 @@ def build_network(layout: str, rng: np.random.Generator, *,
                                  -1, np.inf, "lane", (0.0, 0.0, np.inf)))
             routes.append(_route([_line(np.array([L, off[k]]), np.array([-L, off[k]]))],
                                  -1, np.inf, "lane", (0.0, 0.0, np.inf)))
-        rects = np.array([[0.0, 0.0, 2 * L, road_w, 0.0]])
+        rects = np.array([[0.0, 0.0, 2 * L, road_w + 2 * parking, 0.0]])
         return RoadNetwork(layout, routes, lane_w, n, np.array([0.0, np.pi]), L, 0.0, rects,
-                           np.zeros(2))
+                           np.zeros(2), parking, median)
 
     jitter = np.deg2rad(rng.uniform(-8.0, 8.0, size=4))
     angles = np.deg2rad([0.0, 90.0, 180.0, 270.0]) + jitter + rng.uniform(-np.pi, np.pi)
@@ -186,10 +196,11 @@ def build_network(layout: str, rng: np.random.Generator, *,
                 v_turn = {"right": 4.5, "left": 6.5, "straight": np.inf}[turn]
                 routes.append(_route([inbound, conn, outbound], arms.index(a), s_stop, turn,
                                      (s_stop - 15.0, s_conn, v_turn)))
-    rects = [[*(_unit(angles[a]) * (H + L) / 2), L - H, road_w, angles[a]] for a in arms]
+    rects = [[*(_unit(angles[a]) * (H + L) / 2), L - H, road_w + 2 * parking, angles[a]]
+             for a in arms]
     rects.append([0.0, 0.0, 2 * H + 2.0, 2 * H + 2.0, angles[0]])
     return RoadNetwork(layout, routes, lane_w, n, angles[arms], L, H, np.asarray(rects),
-                       np.zeros(2))
+                       np.zeros(2), parking, median)
 
 
 def _rect_corners(r: np.ndarray) -> np.ndarray:

@@ -14,8 +14,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from v2x_ahd_ros.sim.roads import RoadNetwork, points_in_rects, rects_overlap
+from v2x_ahd_ros.sim.vehicles import draw_size
 
-__all__ = ["CLASSES", "Clutter", "Traffic", "build_clutter", "vehicle_boxes"]
+__all__ = ["CLASSES", "Clutter", "Parked", "Traffic", "build_clutter", "park_vehicles",
+           "vehicle_boxes"]
 
 # class -> (l range, w range, h range, share, desired speed range m/s)
 CLASSES: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[float, float], float,
@@ -44,21 +46,23 @@ class Clutter:
     cyl_refl: np.ndarray = field(default_factory=lambda: np.zeros(0))
     spheres: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     sph_refl: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cyl_kind: list[str] = field(default_factory=list)    # "trunk" | "pole" | "mast"
 
 
 def _box_rect(b: np.ndarray) -> np.ndarray:
     return np.array([b[0], b[1], b[3], b[4], b[6]])
 
 
-def build_clutter(net: RoadNetwork, rng: np.random.Generator, *, density: float = 1.0) -> Clutter:
+def build_clutter(net: RoadNetwork, rng: np.random.Generator, *, density: float = 1.0,
+                  sidewalk: float = 3.0) -> Clutter:
     """Buildings and walls behind the sidewalks, trees and street lights along the curbs."""
-    sidewalk = 3.0
     half = net.road_half_width
     grown = net.road_rects.copy()
     grown[:, 3] += 2 * sidewalk
     grown[:, 2] += 2 * sidewalk
     boxes, kinds, refl = [], [], []
     cyl, cyl_refl, sph, sph_refl = [], [], [], []
+    cyl_kind: list[str] = []
     rects: list[np.ndarray] = []
 
     def free(rect: np.ndarray) -> bool:
@@ -106,6 +110,7 @@ def build_clutter(net: RoadNetwork, rng: np.random.Generator, *, density: float 
                     r_cr = rng.uniform(1.5, 3.5)
                     cyl.append([c[0], c[1], r_tr, 0.0, h_tr + r_cr * 0.5])
                     cyl_refl.append(REFL["trunk"] * rng.uniform(0.7, 1.3))
+                    cyl_kind.append("trunk")
                     sph.append([c[0], c[1], h_tr + r_cr, r_cr])
                     sph_refl.append(REFL["foliage"] * rng.uniform(0.7, 1.3))
                 d += rng.uniform(7.0, 16.0)
@@ -115,6 +120,7 @@ def build_clutter(net: RoadNetwork, rng: np.random.Generator, *, density: float 
                 if not points_in_rects(c[None], net.road_rects, 0.2)[0]:
                     cyl.append([c[0], c[1], rng.uniform(0.08, 0.18), 0.0, rng.uniform(5.0, 9.0)])
                     cyl_refl.append(REFL["pole"] * rng.uniform(0.8, 1.3))
+                    cyl_kind.append("pole")
                 d += rng.uniform(25.0, 40.0)
     # Buildings at the junction corners block the view across it (the classic V2X case).
     if net.layout != "straight":
@@ -139,11 +145,18 @@ def build_clutter(net: RoadNetwork, rng: np.random.Generator, *, density: float 
         cyl_refl=np.clip(np.asarray(cyl_refl, dtype=np.float64), 0.0, 1.0),
         spheres=np.asarray(sph, dtype=np.float64).reshape(-1, 4),
         sph_refl=np.clip(np.asarray(sph_refl, dtype=np.float64), 0.0, 1.0),
+        cyl_kind=cyl_kind,
     )
 
 
-def _draw_dims(rng: np.random.Generator, cls: str) -> tuple[np.ndarray, float, float]:
+def _draw_dims(rng: np.random.Generator, cls: str,
+               generator: int = 1) -> tuple[np.ndarray, float, float]:
     lr, wr, hr, _, vr = CLASSES[cls]
+    if generator >= 2:
+        # Sizes from published dataset statistics (sim/vehicles.py); the reflectivity is the
+        # paint scale drawn with the parts, so the third value is unused there.
+        dims = draw_size(cls, rng)
+        return dims, float(rng.uniform(*vr)), 1.0
     dims = np.array([rng.uniform(*lr), rng.uniform(*wr), rng.uniform(*hr)])
     return dims, float(rng.uniform(*vr)), float(rng.uniform(0.15, 0.9))
 
@@ -158,8 +171,9 @@ class Traffic:
 
     def __init__(self, net: RoadNetwork, rng: np.random.Generator, n_vehicles: int,
                  n_cavs: int, *, dt: float = 0.1, horizon_s: float = 10.0,
-                 light_cycle_s: float = 20.0) -> None:
+                 light_cycle_s: float = 20.0, generator: int = 1) -> None:
         self.net, self.rng, self.dt = net, rng, dt
+        self.generator = generator
         self.t = 0.0
         self.light_cycle = light_cycle_s
         self.light_offset = float(rng.uniform(0.0, light_cycle_s))
@@ -228,7 +242,7 @@ class Traffic:
     def _try_add(self, r: int, s: float, cls: str, *, cav: bool = False,
                  horizon_s: float = 0.0) -> bool:
         net, rng, c = self.net, self.rng, self._cols
-        dims, vdes, refl = _draw_dims(rng, cls)
+        dims, vdes, refl = _draw_dims(rng, cls, self.generator)
         if cav and net.lengths[r] - s < vdes * horizon_s + 10.0:
             return False
         if s < 0 or s > net.lengths[r] - 5.0:
@@ -359,3 +373,66 @@ class Traffic:
                 boxes[i] = box
             else:
                 self.active[i] = False
+
+
+@dataclass
+class Parked:
+    """Parked vehicles (static): boxes (P, 7) with z = h / 2 over flat ground, class names."""
+
+    boxes: np.ndarray
+    classes: list[str]
+
+
+def park_vehicles(net: RoadNetwork, rng: np.random.Generator, *, reach: float = 110.0,
+                  occupancy: tuple[float, float] = (0.4, 0.9)) -> Parked:
+    """Fill the parking strips (``net.parking`` wide) along the kerbs of every arm, from the
+    junction corner out to ``reach`` m: parallel parking, or echelon parking at 30-60 degrees
+    where the strip is deep enough. Each kerb side draws its own style and occupancy. Boxes
+    never touch the driven lanes nor each other."""
+    if net.parking <= 0:
+        return Parked(np.zeros((0, 7)), [])
+    lh, half = net.lanes_half, net.road_half_width
+    lanes = net.road_rects[:, [0, 1, 2, 3, 4]].copy()
+    lanes[:, 3] = np.minimum(lanes[:, 3], 2 * lh + 0.6)     # the driven lanes, plus margin
+    start = net.junction_half + half + 2.0 if net.layout != "straight" else -reach
+    arms = net.arm_angles if net.layout != "straight" else net.arm_angles[:1]
+    boxes: list[np.ndarray] = []
+    classes: list[str] = []
+    for ang in arms:                        # a few arms x two kerbs, a few dozen cars each
+        u = np.array([np.cos(ang), np.sin(ang)])
+        n = np.array([-u[1], u[0]])
+        for side in (-1.0, 1.0):
+            angled = net.parking >= 4.5 and rng.uniform() < 0.6
+            theta = np.deg2rad(rng.uniform(30.0, 60.0)) if angled else 0.0
+            occ = rng.uniform(*occupancy)
+            d = start + rng.uniform(0.0, 4.0)
+            while d < reach:
+                cls = "van" if rng.uniform() < 0.15 else "car"
+                dims = draw_size(cls, rng)
+                L, W = dims[0], dims[1]
+                if angled:
+                    step = (W + rng.uniform(0.5, 0.9)) / np.sin(theta)
+                    depth = L * np.sin(theta) + W * np.cos(theta)
+                    # Front towards the traffic direction of the kerb side's lane.
+                    yaw = ang + side * theta + (np.pi if side < 0 else 0.0)
+                else:
+                    step = L + rng.uniform(0.8, 2.5)
+                    depth = W
+                    yaw = ang + (0.0 if side < 0 else np.pi) + rng.normal(0.0, 0.03)
+                if depth > net.parking - 0.3:
+                    d += step
+                    continue
+                if rng.uniform() < occ:
+                    lat = half - 0.25 - depth / 2
+                    c = u * (d + step / 2) + n * side * lat
+                    box = np.array([c[0], c[1], dims[2] / 2, L, W, dims[2], yaw])
+                    rect = box[[0, 1, 3, 4, 6]]
+                    free = not rects_overlap(rect, lanes).any()
+                    if free and boxes:
+                        others = np.asarray(boxes)[:, [0, 1, 3, 4, 6]]
+                        free = not rects_overlap(rect, others).any()
+                    if free:
+                        boxes.append(box)
+                        classes.append(cls)
+                d += step
+    return Parked(np.asarray(boxes, dtype=np.float64).reshape(-1, 7), classes)
