@@ -105,7 +105,7 @@ def test_occlusion_first_hit_wins() -> None:
 
 def test_hidden_vehicle_not_in_gt_visible_one_is() -> None:
     cfg = _cfg(layout="straight", n_vehicles=3, n_cavs=1, n_rsus=0, n_frames=1,
-               vehicle_sensor=replace(SMALL, dropout=0.0))
+               vehicle_sensor=replace(SMALL, dropout=0.0), generator=1)
     sc = Scenario(cfg)
     tr = sc.traffic
     assert tr.cav[0] and len(tr.s) == 3
@@ -155,7 +155,7 @@ def test_gt_only_hit_vehicles_stable_ids() -> None:
     n_checked = 0
     for fr in frames:
         assert len(fr.gt_ids) == len(set(fr.gt_ids.tolist())) > 0
-        assert set(fr.gt_classes) <= {"car", "van", "truck", "bus"}
+        assert set(fr.gt_classes) <= {"car", "van", "truck", "bus", "pedestrian", "cyclist"}
         cloud = np.vstack([_to_map(fr.true_poses[a], fr.points[a]) for a in fr.points])
         for box, oid, n in zip(fr.gt_boxes, fr.gt_ids, fr.gt_points, strict=False):
             inside = _in_box(cloud, box, 0.15).sum()
@@ -168,11 +168,16 @@ def test_gt_only_hit_vehicles_stable_ids() -> None:
     assert n_checked > 10
 
 
-def test_vehicles_not_in_gt_have_no_points() -> None:
-    cfg = _cfg(n_frames=1)
+@pytest.mark.parametrize("generator", [1, 2])
+def test_vehicles_not_in_gt_have_no_points(generator: int) -> None:
+    cfg = _cfg(n_frames=1, generator=generator)
     sc = Scenario(cfg)
-    boxes = sc.traffic.boxes()[sc.traffic.active]
-    ids = sc.traffic.ids[sc.traffic.active]
+    if generator == 1:
+        boxes = sc.traffic.boxes()[sc.traffic.active]
+        ids = sc.traffic.ids[sc.traffic.active]
+    else:   # every object: moving and parked vehicles, pedestrians, cyclists
+        obj, active = sc.object_boxes()
+        boxes, ids = obj[active], sc.object_ids_classes()[0][active]
     fr = next(sc.frames())
     cloud = np.vstack([_to_map(fr.true_poses[a], fr.points[a]) for a in fr.points])
     missing = [b for b, i in zip(boxes, ids, strict=False) if i not in fr.gt_ids]
@@ -190,7 +195,7 @@ def test_min_points_threshold_shrinks_gt() -> None:
 # -- world ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("layout", ["cross", "tjunction", "straight"])
 def test_vehicles_stay_on_lanes_without_overlap(layout: str) -> None:
-    sc = Scenario(_cfg(layout=layout, n_vehicles=40, n_frames=60, n_rsus=0))
+    sc = Scenario(_cfg(layout=layout, n_vehicles=40, n_frames=60, n_rsus=0, generator=1))
     tr, net = sc.traffic, sc.net
     moved = np.zeros(len(tr.s))
     for _ in range(60):
@@ -210,7 +215,7 @@ def test_vehicles_stay_on_lanes_without_overlap(layout: str) -> None:
 
 
 def test_rsu_height_and_type() -> None:
-    sc = Scenario(_cfg(n_rsus=2, n_frames=1))
+    sc = Scenario(_cfg(n_rsus=2, n_frames=1, generator=1))
     rsus = [a for a in sc.agents if a.name.startswith("rsu_")]
     assert [a.name for a in rsus] == ["rsu_0", "rsu_1"]
     infos = {i.name: i for i in sc.agent_infos()}
@@ -295,3 +300,246 @@ def test_cli_generate_and_recipes(tmp_path: Path) -> None:
     test_seeds = seeds["test"]
     demo = dict(SAMPLES)["sample_test_000"]
     assert demo.seed in test_seeds and demo.seed not in seeds["train"]
+
+
+# -- generator 2: parts, sizes, traffic, ground, pedestrians, versions -----------------------
+def _corners_inside(parts: object, boxes: np.ndarray, tol: float = 1e-6) -> bool:
+    """Every corner of every part box lies inside its owner's box."""
+    from v2x_ahd_ros.sim.vehicles import VehicleParts
+
+    assert isinstance(parts, VehicleParts)
+    pb, ob = parts.boxes, boxes[parts.owner]
+    sx = np.array([1, 1, -1, -1, 1, 1, -1, -1])[None, :]
+    sy = np.array([1, -1, 1, -1, 1, -1, 1, -1])[None, :]
+    sz = np.array([1, 1, 1, 1, -1, -1, -1, -1])[None, :]
+    c, s = np.cos(pb[:, 6:7]), np.sin(pb[:, 6:7])
+    lx, ly = sx * pb[:, 3:4] / 2, sy * pb[:, 4:5] / 2
+    x = pb[:, 0:1] + c * lx - s * ly - ob[:, 0:1]
+    y = pb[:, 1:2] + s * lx + c * ly - ob[:, 1:2]
+    z = pb[:, 2:3] + sz * pb[:, 5:6] / 2 - ob[:, 2:3]
+    co, so = np.cos(ob[:, 6:7]), np.sin(ob[:, 6:7])
+    u, v = co * x + so * y, -so * x + co * y
+    return bool((np.abs(u) <= ob[:, 3:4] / 2 + tol).all()
+                and (np.abs(v) <= ob[:, 4:5] / 2 + tol).all()
+                and (np.abs(z) <= ob[:, 5:6] / 2 + tol).all())
+
+
+def test_vehicle_parts_per_class_and_materials() -> None:
+    from v2x_ahd_ros.sim.materials import Material as M
+    from v2x_ahd_ros.sim.vehicles import PART_NAMES, vehicle_primitives
+
+    classes = ["car", "van", "truck", "bus", "pedestrian", "Cyclist"]
+    boxes = np.array([[5.0, 2.0, 0.8, 4.5, 1.8, 1.6, 0.3], [-8.0, 1.0, 1.1, 5.2, 2.0, 2.2, 2.0],
+                      [20.0, -4.0, 1.7, 10.0, 2.5, 3.6, -0.8],
+                      [0.0, 30.0, 1.7, 12.5, 2.6, 3.4, 1.2],
+                      [3.0, -9.0, 0.9, 0.8, 0.6, 1.75, 0.7], [9.0, 9.0, 0.85, 1.8, 0.6, 1.7, -2.5]])
+    parts = vehicle_primitives(boxes, classes, np.random.default_rng(0))
+    assert len(parts) == len(parts.mat) == len(parts.owner) == len(parts.refl_scale)
+    assert set(parts.owner.tolist()) == set(range(6))
+    assert _corners_inside(parts, boxes)
+
+    def mats(k: int) -> list[int]:
+        return parts.mat[parts.owner == k].tolist()
+
+    def n_part(k: int, name: str) -> int:
+        return int(((parts.owner == k) & (parts.part == PART_NAMES.index(name))).sum())
+
+    for k in range(4):   # every vehicle: paint, glass, tyres, two plates, lamps
+        m = mats(k)
+        assert {M.GLASS, M.TYRE, M.PLATE, M.LIGHT} <= set(m) and m.count(M.PLATE) == 2
+        assert M.CAR_PAINT in m or M.METAL in m
+    assert n_part(0, "wheel") == 4 and n_part(3, "wheel") == 4 and n_part(2, "wheel") >= 6
+    assert n_part(2, "cargo") == 1 and mats(2)[[*parts.part[parts.owner == 2]].index(
+        PART_NAMES.index("cargo"))] == M.METAL
+    assert n_part(3, "pillar") >= 3                              # bus window band
+    assert {M.CLOTHING, M.SKIN} <= set(mats(4)) and M.TYRE not in mats(4)
+    assert mats(5).count(M.TYRE) == 2 and M.SKIN in mats(5)
+    # glass is the upper part of a car: rays that pass it meet the interior or the far side
+    g = parts.boxes[(parts.owner == 0) & (parts.mat == M.GLASS)][0]
+    assert g[2] - g[5] / 2 > boxes[0, 2] - boxes[0, 5] / 2 + 0.6
+    # paint drawn once per vehicle: body and roof share it, vehicles differ
+    paint = [set(parts.refl_scale[(parts.owner == k) & (parts.mat == M.CAR_PAINT)].tolist())
+             for k in (0, 1)]
+    assert len(paint[0]) == 1 and paint[0] != paint[1]
+    with pytest.raises(ValueError, match="unknown class"):
+        vehicle_primitives(boxes[:1], ["tram"], np.random.default_rng(0))
+    with pytest.raises(ValueError, match=r"\(N, 7\)"):
+        vehicle_primitives(boxes[:, :6], classes, np.random.default_rng(0))
+
+
+def test_sizes_follow_published_statistics() -> None:
+    from v2x_ahd_ros.sim.vehicles import SIZE_STATS, draw_size
+
+    rng = np.random.default_rng(1)
+    for cls, (sources, lo, hi) in SIZE_STATS.items():
+        d = np.array([draw_size(cls, rng) for _ in range(600)])
+        assert (d >= np.array(lo) - 1e-9).all() and (d <= np.array(hi) + 1e-9).all()
+        mean_of_sources = np.mean([m for m, _ in sources], axis=0)
+        assert np.allclose(d.mean(axis=0), mean_of_sources, rtol=0.06), cls
+    bus = np.array([draw_size("bus", rng) for _ in range(400)])
+    truck = np.array([draw_size("truck", rng) for _ in range(400)])
+    assert bus[:, 0].max() > 12.5 and bus[:, 0].max() <= 13.0
+    assert truck[:, 2].max() > 3.8 and truck[:, 2].max() <= 4.0
+    assert 3.88 <= np.array([draw_size("car", rng) for _ in range(400)])[:, 0].mean() <= 4.63
+
+
+def _rel_heading_deg(sc: Scenario, boxes: np.ndarray) -> np.ndarray:
+    """Heading relative to the nearest arm's direction, folded to 0-90 degrees."""
+    ang = sc.net.arm_angles
+    xy = boxes[:, :2]
+    u = np.cos(ang)[None] * xy[:, :1] + np.sin(ang)[None] * xy[:, 1:2]
+    v = -np.sin(ang)[None] * xy[:, :1] + np.cos(ang)[None] * xy[:, 1:2]
+    near = np.where(u >= 0, np.abs(v), np.inf).argmin(axis=1)
+    d = np.abs((boxes[:, 6] - ang[near]) % np.pi)
+    return np.degrees(np.minimum(d, np.pi - d))
+
+
+def test_parked_and_turning_headings_spread() -> None:
+    cfg = _cfg(seed=11, layout="cross", n_frames=30, n_vehicles=40, n_cavs=2, n_rsus=0,
+               vehicle_sensor=TINY, generator=2)
+    sc = Scenario(cfg)
+    assert sc.net.parking > 0 and len(sc.parked.classes) > 10
+    rel = []
+    for fr in sc.frames():
+        veh = np.isin(fr.gt_classes, ["car", "van", "truck", "bus"])
+        rel.append(_rel_heading_deg(sc, fr.gt_boxes[veh]))
+    rel = np.concatenate(rel)
+    hist, _ = np.histogram(rel, bins=[0, 10, 30, 60, 80, 90.01])
+    share = hist / hist.sum()
+    assert share[2] > 0.05, share            # mass at 30-60 degrees relative to the roads
+    assert share[0] > 0.4, share             # most still follow the lanes
+    # vehicles turning through the junction pass every in-between heading
+    moving = _rel_heading_deg(sc, sc.traffic.boxes()[sc.traffic.active])
+    assert len(moving) > 10
+    # roadside units: any heading, not tied to the roads
+    yaws = []
+    for seed in range(8):
+        s2 = Scenario(_cfg(seed=seed, n_frames=1, n_rsus=2, generator=2))
+        for a in s2.agents:
+            if a.vehicle < 0:
+                T = a.T_fixed
+                yaws.append(_rel_heading_deg(s2, np.array([[T[0, 3], T[1, 3], 0, 1, 1, 1,
+                                                            np.arctan2(T[1, 0], T[0, 0])]]))[0])
+    assert len(np.unique(np.floor(np.array(yaws) / 15.0))) >= 4, yaws
+
+
+def test_pedestrians_cyclists_in_gt_with_class_on_sidewalks() -> None:
+    from v2x_ahd_ros.sim.materials import Material as M
+
+    sc, frames = _frames(_cfg(seed=7, n_frames=3, generator=2, pedestrians_range=(20, 20),
+                              cyclists_range=(8, 8), vehicle_sensor=SMALL))
+    assert len(sc.actors) == 28
+    ab = sc.actors.boxes()
+    assert (sc.ground.material(ab[:, :2]) == M.SIDEWALK).all()
+    seen = {"pedestrian": 0, "cyclist": 0}
+    for fr in frames:
+        assert len(set(fr.gt_ids.tolist())) == len(fr.gt_ids)
+        cloud = np.vstack([_to_map(fr.true_poses[a], fr.points[a]) for a in fr.points])
+        for box, cls, n in zip(fr.gt_boxes, fr.gt_classes, fr.gt_points, strict=True):
+            if cls in seen:
+                seen[cls] += 1
+                assert _in_box(cloud, box, 0.1).sum() >= 1 and n >= 1
+                lo, hi = (1.45, 2.0) if cls == "pedestrian" else (1.55, 1.95)
+                assert lo <= box[5] <= hi
+    assert seen["pedestrian"] >= 3 and seen["cyclist"] >= 1, seen
+    # actors move along their path and keep their id
+    b0 = sc.actors.boxes()
+    sc.actors.step(1.0)
+    moved = np.hypot(*(sc.actors.boxes()[:, :2] - b0[:, :2]).T)
+    assert (moved[sc.actors.cls == 1] > 2.5).all()
+
+
+def test_ground_height_crown_kerbs_and_materials() -> None:
+    from v2x_ahd_ros.sim.ground import build_ground, kerb_boxes
+    from v2x_ahd_ros.sim.materials import Material as M
+    from v2x_ahd_ros.sim.roads import build_network
+
+    rng = np.random.default_rng(3)
+    net = build_network("cross", rng, parking=2.6)
+    gr = build_ground(net, rng)
+    # smooth and gentle: no step over 5 cm, slope under 5 %
+    t = np.linspace(-150, 150, 3001)
+    for ang in (0.3, 1.2, 2.5):
+        line = np.column_stack([t * np.cos(ang), t * np.sin(ang)])
+        dh = np.abs(np.diff(gr.height(line)))
+        assert dh.max() < 0.005 and (dh / 0.1).max() < 0.05
+    # the crown: a road axis stands above its kerbs (after removing the plane and waves)
+    a = net.arm_angles[0]
+    u, n = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
+    half = net.road_half_width
+    p = np.array([u * 40.0, u * 40.0 + n * half, u * 40.0 - n * half])
+    h = gr.height(p)
+    assert h[0] - (h[1] + h[2]) / 2 > 0.04
+    mat = gr.material(np.array([u * 40 + n * 1.5, u * 40 + n * (half + 1.0),
+                                u * 40 + n * (half + 30.0)]))
+    assert mat[0] == M.ASPHALT and mat[1] == M.SIDEWALK and mat[2] in (M.VEGETATION, M.CONCRETE)
+    # lane markings: an edge line across a lateral scan of the arm
+    scan = u * 40 + np.linspace(-half, half, 2000)[:, None] * n
+    assert (gr.material(scan) == M.LANE_MARKING).sum() >= 4
+    # kerbs: just outside the paved edge, seated on the ground, 12-18 cm proud of it
+    kb = kerb_boxes(gr, rng)
+    assert len(kb) > 50
+    g = gr.height(kb[:, :2])
+    assert (kb[:, 2] - kb[:, 5] / 2 < g).all()
+    proud = kb[:, 2] + kb[:, 5] / 2 - g
+    assert (proud > 0.08).all() and (proud < 0.25).all()
+    assert (gr.material(kb[:, :2]) != M.ASPHALT).mean() > 0.9
+
+
+def test_v2_objects_and_sensors_follow_the_ground() -> None:
+    sc = Scenario(_cfg(seed=9, n_frames=1, generator=2))
+    obj, active = sc.object_boxes()
+    g = sc.ground.height(obj[:, :2])
+    assert np.allclose(obj[:, 2] - obj[:, 5] / 2, g)
+    fr = next(sc.frames())
+    for a in sc.agents:
+        T = fr.true_poses[a.name]
+        gz = sc.ground.height(T[None, :2, 3])[0]
+        assert T[2, 3] == pytest.approx(gz + a.sensor_height, abs=1e-9)
+    assert {a.name: a.sensor.name for a in sc.agents}   # defaults resolved
+    assert sc.cfg.vehicle_sensor is not None and sc.cfg.generator == 2
+
+
+def test_sample_recipe_is_generator_1_and_reproduces_committed_bag() -> None:
+    from v2x_ahd_ros.bag.reader import BagReader
+
+    assert all(c.generator == 1 for _, c in SAMPLES)
+    bag = REPO / "bags" / "sample_train_000"
+    cfg = dict(SAMPLES)["sample_train_000"]
+    got = list(BagReader(bag).frames())
+    made = list(Scenario(cfg).frames())
+    assert len(got) == len(made) == cfg.n_frames
+    for g, f in zip(got, made, strict=True):
+        assert g.stamp_ns == f.stamp_ns
+        for k in f.points:
+            assert np.array_equal(g.clouds[k], f.points[k]), k
+        og, of = np.argsort(g.gt_ids), np.argsort(f.gt_ids)
+        assert np.array_equal(g.gt_ids[og], f.gt_ids[of])
+        assert np.allclose(g.gt_boxes[og, :6], f.gt_boxes[of, :6], atol=1e-4)
+
+
+def test_v2_recipe_splits() -> None:
+    from v2x_ahd_ros.sim.recipes import RECIPES
+
+    assert RECIPES["v1"] is SPLITS and SPLITS["train"].n_scenarios == 10
+    assert all(c.generator == 1 for sp in SPLITS for _, c in split_configs(sp))
+    seeds: dict[str, set[int]] = {}
+    for sp in ("train", "val", "test"):
+        cf = split_configs(sp, recipe="v2")
+        cfgs = [c for _, c in cf]
+        seeds[sp] = {c.seed for c in cfgs}
+        assert all(c.generator == 2 for c in cfgs)
+        assert {c.layout for c in cfgs} == {"cross", "tjunction", "straight"}
+        if sp != "train":
+            assert len(cfgs) >= 6
+            assert {c.n_cavs for c in cfgs} == {2, 3, 4, 5}
+            assert {c.n_rsus for c in cfgs} == {0, 1, 2}
+            for lay in ("cross", "tjunction", "straight"):
+                assert {c.n_cavs for c in cfgs if c.layout == lay} == {2, 3, 4, 5}
+        assert all(c.n_rsus <= 1 for c in cfgs if c.layout == "straight")
+        v1 = {c.seed for _, c in split_configs(sp, n_scenarios=100)}
+        assert not seeds[sp] & v1
+    assert not (seeds["train"] & seeds["val"]) and not (seeds["val"] & seeds["test"])
+    assert not (seeds["train"] & seeds["test"])
+    with pytest.raises(ValueError, match="recipe"):
+        split_configs("val", recipe="v9")

@@ -2,7 +2,9 @@
 
     v2x-ahd-sim generate --out bags/my_scene --seed 3 --layout cross --frames 100 --cavs 3 --rsus 1
     v2x-ahd-sim samples --out bags --force          # the committed sample set (bags/README.md)
-    v2x-ahd-sim benchmark --out data/benchmark --split train|val|test|all
+    v2x-ahd-sim benchmark --split train|val|test|all [--recipe v2|v1]
+        # v2 (default, generator 2) -> data/benchmark_v2; v1 (the shipped checkpoint's) ->
+        # data/benchmark
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import numpy as np
 
 from v2x_ahd_ros.sim.lidar import PRESETS
 from v2x_ahd_ros.sim.noise import NoiseConfig
-from v2x_ahd_ros.sim.recipes import SAMPLES, SPLITS, split_configs
+from v2x_ahd_ros.sim.recipes import RECIPES, SAMPLES, SPLITS, split_configs
 from v2x_ahd_ros.sim.roads import LAYOUTS
 from v2x_ahd_ros.sim.scenario import FrameData, Scenario, ScenarioConfig, write_scenario
 
@@ -68,7 +70,11 @@ def run_one(name: str, cfg: ScenarioConfig, out: Path, *, force: bool = False) -
     wall = time.perf_counter() - t0
     size = sum(f.stat().st_size for f in out.iterdir()) / 1e6
     agents = ", ".join(f"{a.name}({a.sensor.name}@{a.sensor_height:.1f}m)" for a in sc.agents)
-    print(f"{name}: seed {cfg.seed} {cfg.layout}, {len(sc.traffic.s)} vehicles, agents {agents}; "
+    n_obj = f"{len(sc.traffic.s)} vehicles"
+    if sc.ground is not None:
+        n_obj += f" + {len(sc.parked.classes)} parked, {len(sc.actors)} pedestrians/cyclists"
+    print(f"{name}: generator {cfg.generator}, seed {cfg.seed} {cfg.layout}, {n_obj}, "
+          f"agents {agents}; "
           f"{counts['frames']} frames in {wall:.1f} s, {size:.1f} MB -> {out}")
     print(f"  {st.line()}")
     return {**counts, "wall_s": wall, "size_mb": size}
@@ -82,8 +88,13 @@ def _add_generate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicles", type=int, default=None, help="default: drawn from 10-60")
     p.add_argument("--cavs", type=int, default=3, help="connected vehicles (1-5)")
     p.add_argument("--rsus", type=int, default=0, help="roadside units (0-2)")
-    p.add_argument("--vehicle-sensor", choices=sorted(PRESETS), default="vehicle32")
-    p.add_argument("--rsu-sensor", choices=sorted(PRESETS), default="rsu64")
+    p.add_argument("--generator", type=int, choices=(1, 2), default=2,
+                   help="1: the sample bags' generator (solid boxes, flat ground); 2: parts, "
+                   "ground, parked vehicles, pedestrians and cyclists (default)")
+    p.add_argument("--vehicle-sensor", choices=sorted(PRESETS), default=None,
+                   help="default: vehicle32 (generator 1) or the datasheet default (2)")
+    p.add_argument("--rsu-sensor", choices=sorted(PRESETS), default=None,
+                   help="default: rsu64 (generator 1) or the datasheet default (2)")
     p.add_argument("--min-points", type=int, default=1, help="GT: points of one agent on a box")
     p.add_argument("--loc-noise-xy", type=float, default=0.0, help="pose noise std (m)")
     p.add_argument("--loc-noise-yaw-deg", type=float, default=0.0, help="pose yaw noise std")
@@ -102,7 +113,11 @@ def main(argv: list[str] | None = None) -> int:
     ps.add_argument("--only", default=None, help="generate only this sample name")
     ps.add_argument("--force", action="store_true")
     pb = sub.add_parser("benchmark", help="train/val/test scenarios (disjoint seeds and layouts)")
-    pb.add_argument("--out", type=Path, default=Path("data/benchmark"))
+    pb.add_argument("--out", type=Path, default=None,
+                    help="default: data/benchmark_v2 (recipe v2), data/benchmark (v1)")
+    pb.add_argument("--recipe", choices=sorted(RECIPES), default="v2",
+                    help="v2: generator 2, >= 12 val/test scenarios (default); v1: the recipe "
+                    "of the shipped checkpoint")
     pb.add_argument("--split", choices=[*SPLITS, "all"], default="all")
     pb.add_argument("--scenarios", type=int, default=None, help="override scenarios per split")
     pb.add_argument("--frames", type=int, default=None, help="override frames per scenario")
@@ -113,8 +128,10 @@ def main(argv: list[str] | None = None) -> int:
         if a.cmd == "generate":
             cfg = ScenarioConfig(
                 seed=a.seed, layout=a.layout, n_frames=a.frames, n_vehicles=a.vehicles,
-                n_cavs=a.cavs, n_rsus=a.rsus, vehicle_sensor=PRESETS[a.vehicle_sensor],
-                rsu_sensor=PRESETS[a.rsu_sensor], min_points=a.min_points,
+                n_cavs=a.cavs, n_rsus=a.rsus, generator=a.generator,
+                vehicle_sensor=PRESETS[a.vehicle_sensor] if a.vehicle_sensor else None,
+                rsu_sensor=PRESETS[a.rsu_sensor] if a.rsu_sensor else None,
+                min_points=a.min_points,
                 noise=NoiseConfig(a.loc_noise_xy, a.loc_noise_yaw_deg, a.latency_frames))
             run_one(a.out.name, cfg, a.out, force=a.force)
         elif a.cmd == "samples":
@@ -127,10 +144,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"samples: {len(todo)} bags, {total:.1f} MB")
         else:
             splits = list(SPLITS) if a.split == "all" else [a.split]
+            out_root = a.out or Path("data/benchmark_v2" if a.recipe == "v2" else
+                                     "data/benchmark")
+            a.out = out_root
             t0 = time.perf_counter()
             n = 0
             for sp in splits:
-                for name, cfg in split_configs(sp, n_scenarios=a.scenarios, n_frames=a.frames):
+                for name, cfg in split_configs(sp, n_scenarios=a.scenarios, n_frames=a.frames,
+                                               recipe=a.recipe):
                     out = a.out / sp / name
                     if out.exists() and not a.force and (out / "metadata.yaml").exists():
                         print(f"{name}: exists, kept (use --force to regenerate)")

@@ -1,9 +1,23 @@
-"""Named scenario sets: the committed sample bags and the train/val/test benchmark recipe.
+"""Named scenario sets: the committed sample bags and the train/val/test benchmark recipes.
 
-Splits never share a seed: train uses seeds 1000-1999, val 2000-2999, test 3000-3999. The road
-layout geometry (arm angles, lane count and width, buildings, trees) is drawn from the seed, so
-no layout instance is shared across splits either; every split cycles through all three layout
-types (cross, tjunction, straight) so that each is represented in each split.
+Two benchmark recipes (``RECIPES``):
+
+- ``v1``: the recipe the shipped checkpoint was trained on (generator 1; train 10 x 80, val 3 x 80,
+  test 3 x 80 frames; seeds train 1000-, val 2000-, test 3000-). Kept reachable by name
+  (``v2x-ahd-sim benchmark --recipe v1``) so that old numbers can be reproduced.
+- ``v2`` (default): generator 2 (parts, ground, parked vehicles, pedestrians, cyclists, datasheet
+  sensors). train 36 x 40, val 12 x 30, test 12 x 30 frames; seeds train 1100-, val 2100-,
+  test 3100-. Why these sizes: frames 100 ms apart are strongly correlated, so a split's AP
+  varies with the number of *scenarios* far more than with frames per scenario. 12 scenarios
+  give every layout 4 times and every connected-vehicle count 2-5 once per layout (each
+  roadside-unit count 0-2 several times); with ~20-40 scored vehicles per frame that is ~10k
+  boxes per split. Train keeps the old recipe's frame budget order (1440 frames against 800)
+  spread over 3.6x more scenarios, which buys variety at the same CPU cost per epoch.
+
+Splits never share a seed (train 1000-1999, val 2000-2999, test 3000-3999, both recipes inside
+those ranges and disjoint from each other). The road layout geometry (arm angles, lane count and
+width, buildings, trees) is drawn from the seed, so no layout instance is shared across splits;
+every split cycles through all three layout types.
 """
 
 from __future__ import annotations
@@ -15,7 +29,7 @@ import numpy as np
 from v2x_ahd_ros.sim.lidar import PRESETS
 from v2x_ahd_ros.sim.scenario import ScenarioConfig
 
-__all__ = ["SAMPLES", "SPLITS", "SplitRecipe", "split_configs"]
+__all__ = ["RECIPES", "SAMPLES", "SPLITS", "SplitRecipe", "split_configs"]
 
 LAYOUT_CYCLE = ("cross", "tjunction", "straight")
 
@@ -27,14 +41,21 @@ class SplitRecipe:
     n_frames: int
 
 
-SPLITS: dict[str, SplitRecipe] = {
+SPLITS: dict[str, SplitRecipe] = {          # recipe v1 (kept as it was)
     "train": SplitRecipe(seed0=1000, n_scenarios=10, n_frames=80),
     "val": SplitRecipe(seed0=2000, n_scenarios=3, n_frames=80),
     "test": SplitRecipe(seed0=3000, n_scenarios=3, n_frames=80),
 }
+SPLITS_V2: dict[str, SplitRecipe] = {
+    "train": SplitRecipe(seed0=1100, n_scenarios=36, n_frames=40),
+    "val": SplitRecipe(seed0=2100, n_scenarios=12, n_frames=30),
+    "test": SplitRecipe(seed0=3100, n_scenarios=12, n_frames=30),
+}
+RECIPES: dict[str, dict[str, SplitRecipe]] = {"v1": SPLITS, "v2": SPLITS_V2}
 
 
 def _config(split: str, i: int, n_frames: int, **over: object) -> tuple[str, ScenarioConfig]:
+    """Recipe v1 (generator 1): agent counts drawn from a stream of the seed."""
     rec = SPLITS[split]
     seed = rec.seed0 + i
     layout = LAYOUT_CYCLE[i % len(LAYOUT_CYCLE)]
@@ -42,21 +63,41 @@ def _config(split: str, i: int, n_frames: int, **over: object) -> tuple[str, Sce
     n_cavs = int(r.integers(2, 5))
     n_rsus = int(r.integers(0, 3)) if layout != "straight" else int(r.integers(0, 2))
     kw: dict[str, object] = dict(seed=seed, layout=layout, n_frames=n_frames, n_cavs=n_cavs,
-                                 n_rsus=n_rsus)
+                                 n_rsus=n_rsus, generator=1)
     kw.update(over)
     return f"{split}_{i:03d}_{layout}", ScenarioConfig(**kw)  # type: ignore[arg-type]
 
 
-def split_configs(split: str, *, n_scenarios: int | None = None,
-                  n_frames: int | None = None) -> list[tuple[str, ScenarioConfig]]:
-    """(name, config) of every scenario of a benchmark split."""
-    if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; valid: {', '.join(SPLITS)}, all")
-    rec = SPLITS[split]
+def _config_v2(split: str, i: int, n_frames: int) -> tuple[str, ScenarioConfig]:
+    """Recipe v2 (generator 2): agent counts cycled, not drawn, so that every split of 12
+    covers each layout x connected-vehicle count (2-5) and every roadside-unit count (0-2)."""
+    rec = SPLITS_V2[split]
+    seed = rec.seed0 + i
+    layout = LAYOUT_CYCLE[i % 3]
+    n_cavs = 2 + (i // 3) % 4
+    n_rsus = (i + i // 3) % 3
+    if layout == "straight":
+        n_rsus = min(n_rsus, 1)                   # one pole beside a straight road at most
+    cfg = ScenarioConfig(seed=seed, layout=layout, n_frames=n_frames, n_cavs=n_cavs,
+                         n_rsus=n_rsus, generator=2)
+    return f"{split}_{i:03d}_{layout}", cfg
+
+
+def split_configs(split: str, *, n_scenarios: int | None = None, n_frames: int | None = None,
+                  recipe: str = "v1") -> list[tuple[str, ScenarioConfig]]:
+    """(name, config) of every scenario of a benchmark split of ``recipe`` (``v1``, ``v2``)."""
+    if recipe not in RECIPES:
+        raise ValueError(f"unknown recipe {recipe!r}; valid: {', '.join(RECIPES)}")
+    splits = RECIPES[recipe]
+    if split not in splits:
+        raise ValueError(f"unknown split {split!r}; valid: {', '.join(splits)}, all")
+    rec = splits[split]
     n = rec.n_scenarios if n_scenarios is None else n_scenarios
-    if n > 1000:
-        raise ValueError(f"split {split}: at most 1000 scenarios (its seed range), got {n}")
-    return [_config(split, i, rec.n_frames if n_frames is None else n_frames) for i in range(n)]
+    if n > (100 if recipe == "v2" else 1000):
+        raise ValueError(f"split {split}: too many scenarios for its seed range, got {n}")
+    nf = rec.n_frames if n_frames is None else n_frames
+    make = _config_v2 if recipe == "v2" else _config
+    return [make(split, i, nf) for i in range(n)]
 
 
 def _sample(name: str, split: str, i: int, n_frames: int, n_cavs: int, n_rsus: int,
@@ -67,7 +108,9 @@ def _sample(name: str, split: str, i: int, n_frames: int, n_cavs: int, n_rsus: i
 
 
 # The committed sample set (bags/, <= 30 MB): lighter sensors and fewer frames than the
-# benchmark. sample_test_000 is the demo scenario: a test-split seed and layout, never trained on.
+# benchmark, generator 1 (the generator they and the shipped checkpoint were made with: they
+# must keep regenerating as they are). sample_test_000 is the demo scenario: a test-split seed
+# and layout, never trained on.
 SAMPLES: list[tuple[str, ScenarioConfig]] = [
     _sample("sample_test_000", "test", 0, 25, 2, 1),
     _sample("sample_train_000", "train", 1, 15, 3, 0),

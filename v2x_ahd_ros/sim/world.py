@@ -383,8 +383,8 @@ class Parked:
     classes: list[str]
 
 
-def park_vehicles(net: RoadNetwork, rng: np.random.Generator, *, reach: float = 110.0,
-                  occupancy: tuple[float, float] = (0.4, 0.9)) -> Parked:
+def park_vehicles(net: RoadNetwork, rng: np.random.Generator, *, reach: float = 85.0,
+                  occupancy: tuple[float, float] = (0.2, 0.65)) -> Parked:
     """Fill the parking strips (``net.parking`` wide) along the kerbs of every arm, from the
     junction corner out to ``reach`` m: parallel parking, or echelon parking at 30-60 degrees
     where the strip is deep enough. Each kerb side draws its own style and occupancy. Boxes
