@@ -1,6 +1,6 @@
 """Scene generator throughput: a 3-agent x 100-frame scenario, bag writing included.
 
-    .venv/bin/python bench/bench_sim.py [--frames 100] [--rsus 0] [--keep DIR]
+    .venv/bin/python bench/bench_sim.py [--frames 100] [--rsus 0] [--generator 2] [--keep DIR]
 
 Prints frames/s, points/s and wall time (target: <= 120 s on the project's 2-core machine), the
 machine load (the machine is shared: compare runs at similar load), and the generated point
@@ -60,10 +60,13 @@ def main() -> int:
     ap.add_argument("--rsus", type=int, default=0)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--layout", default="cross")
+    ap.add_argument("--generator", type=int, choices=(1, 2), default=2,
+                    help="2: parts, ground, parked vehicles, pedestrians (default sensors of "
+                    "generator 2); 1: the sample bags' generator")
     ap.add_argument("--keep", type=Path, default=None, help="write the bag here and keep it")
     a = ap.parse_args()
     cfg = ScenarioConfig(seed=a.seed, layout=a.layout, n_frames=a.frames, n_vehicles=40,
-                         n_cavs=a.cavs, n_rsus=a.rsus)
+                         n_cavs=a.cavs, n_rsus=a.rsus, generator=a.generator)
     tmp = Path(tempfile.mkdtemp(prefix="bench_sim_"))
     out = a.keep or tmp / "bag"
     if out.exists():
@@ -90,8 +93,13 @@ def main() -> int:
     agents = ", ".join(f"{x.name}:{x.sensor.name}" for x in sc.agents)
     print(f"machine: {platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, "
           f"load avg before {load0[0]:.2f} after {os.getloadavg()[0]:.2f}")
-    print(f"scenario: seed {cfg.seed} {cfg.layout}, {len(sc.traffic.s)} vehicles, agents {agents},"
-          f" {counts['frames']} frames")
+    extra = ""
+    if sc.ground is not None:
+        extra = (f" + {len(sc.parked.classes)} parked, {len(sc.actors)} pedestrians/cyclists, "
+                 f"{len(sc.tmpl)} parts, {len(sc.kerbs)} kerb boxes")
+    print(f"scenario: generator {cfg.generator}, seed {cfg.seed} {cfg.layout}, "
+          f"{len(sc.traffic.s)} vehicles{extra}, agents {agents}, {counts['frames']} frames, "
+          f"GT objects/frame {counts['gt_objects'] / max(counts['frames'], 1):.1f}")
     print(f"wall {wall:.1f} s (CPU {cpu:.1f} s), {counts['frames'] / wall:.2f} frames/s, "
           f"{counts['frames'] * len(sc.agents) / wall:.1f} sweeps/s, {n_pts / wall / 1e6:.2f} M "
           f"points/s, bag {size:.0f} MB; target <= 120 s: {'OK' if wall <= 120 else 'TOO SLOW'}")

@@ -454,6 +454,12 @@ def write_scenario(path: str | Path, scenario: Scenario,
     frames = scenario.frames() if frames is None else frames
     n_frames = n_points = n_gt = 0
     with open_writer(path, scenario.agent_infos()) as w:
+        if scenario.cfg.generator >= 2:
+            # metadata.yaml custom_data: which generator made the bag (absent = generator 1, so
+            # regenerated sample bags stay byte-identical). The writer has no public hook yet.
+            inner = getattr(w, "_writer", None)
+            if inner is not None and hasattr(inner, "set_custom_data"):
+                inner.set_custom_data("v2x_ahd_ros.generator", str(scenario.cfg.generator))
         w.write_agents()
         for fr in frames:
             for a in scenario.agents:

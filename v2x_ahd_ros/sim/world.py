@@ -386,7 +386,7 @@ class Parked:
 def park_vehicles(net: RoadNetwork, rng: np.random.Generator, *, reach: float = 85.0,
                   occupancy: tuple[float, float] = (0.2, 0.65)) -> Parked:
     """Fill the parking strips (``net.parking`` wide) along the kerbs of every arm, from the
-    junction corner out to ``reach`` m: parallel parking, or echelon parking at 30-60 degrees
+    junction corner out to ``reach`` m: parallel parking, or echelon parking at 20-70 degrees
     where the strip is deep enough. Each kerb side draws its own style and occupancy. Boxes
     never touch the driven lanes nor each other."""
     if net.parking <= 0:
@@ -403,7 +403,7 @@ def park_vehicles(net: RoadNetwork, rng: np.random.Generator, *, reach: float = 
         n = np.array([-u[1], u[0]])
         for side in (-1.0, 1.0):
             angled = net.parking >= 4.5 and rng.uniform() < 0.6
-            theta = np.deg2rad(rng.uniform(30.0, 60.0)) if angled else 0.0
+            theta = np.deg2rad(rng.uniform(20.0, 70.0)) if angled else 0.0
             occ = rng.uniform(*occupancy)
             d = start + rng.uniform(0.0, 4.0)
             while d < reach:
