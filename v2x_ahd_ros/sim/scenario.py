@@ -45,9 +45,12 @@ _MAT_MEAN = props_array("refl_mean")
 def _default_sensors() -> tuple[SensorModel, SensorModel]:
     try:
         from v2x_ahd_ros.sim import sensors as _s  # the sensor helper's datasheet presets
-        return _s.DEFAULT_VEHICLE_SENSOR, _s.DEFAULT_RSU_SENSOR
+        veh, rsu = _s.DEFAULT_VEHICLE_SENSOR, _s.DEFAULT_RSU_SENSOR
     except (ImportError, AttributeError):
-        return PRESETS["vehicle64"], PRESETS["rsu128"]
+        veh, rsu = "vehicle64", "rsu128"
+    # the defaults are preset names (or models)
+    return (PRESETS[veh] if isinstance(veh, str) else veh,
+            PRESETS[rsu] if isinstance(rsu, str) else rsu)
 
 __all__ = ["AgentSpec", "FrameData", "Scenario", "ScenarioConfig", "write_scenario"]
 
