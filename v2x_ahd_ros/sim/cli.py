@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     pr = sub.add_parser("realism", help="sensor model vs. real sweeps (bags/README.md)")
     pr.add_argument("--real", type=Path, required=True, help="KITTI or SUSTechPOINTS folder")
     pr.add_argument("--sensor", default=None, help="preset (default: the real sensor's)")
-    pr.add_argument("--sim-sweeps", type=int, default=4, help="generated street sweeps")
+    pr.add_argument("--sim-sweeps", type=int, default=8, help="generated street sweeps")
     a = ap.parse_args(argv)
     if a.cmd == "realism":
         from v2x_ahd_ros.sim.realism import report

@@ -82,9 +82,10 @@ class MaterialProps:
 
 MATERIALS: dict[Material, MaterialProps] = {
     # (refl_mean, refl_spread, texture_std, incidence_exp, pass_prob, drop_prob, detect_exp)
-    Material.ASPHALT: MaterialProps(0.22, 0.04, 0.40, 0.3),
-    # Glass beads in road paint retro-reflect: bright, weak angle dependence.
-    Material.LANE_MARKING: MaterialProps(0.60, 0.15, 0.25, 0.1, 0.0, 0.0, 0.3),
+    Material.ASPHALT: MaterialProps(0.22, 0.04, 0.30, 0.3),
+    # Road paint (beads worn): about 1.5x asphalt, weak angle dependence (KITTI: < 0.3 % of
+    # ground returns above 0.6).
+    Material.LANE_MARKING: MaterialProps(0.30, 0.08, 0.25, 0.1, 0.0, 0.0, 0.3),
     Material.CONCRETE: MaterialProps(0.20, 0.05, 0.25, 0.3),
     Material.SIDEWALK: MaterialProps(0.20, 0.05, 0.30, 0.3),
     # Grass / low vegetation: NIR-bright, rough (diffuse), some rays fall through gaps.

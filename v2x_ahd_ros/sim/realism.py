@@ -30,10 +30,10 @@ from pathlib import Path
 import numpy as np
 
 from v2x_ahd_ros.sim.lidar import PRESETS, Scene, SensorModel, cast
-from v2x_ahd_ros.sim.materials import MATERIALS, Material, draw_object_reflectance
+from v2x_ahd_ros.sim.materials import Material
 
-__all__ = ["Measure", "RealSweep", "SweepStats", "car_parts", "load_real", "object_measures",
-           "report", "sweep_measures", "sweep_stats"]
+__all__ = ["Measure", "RealSweep", "SweepStats", "load_real", "object_measures", "report",
+           "street_sweeps", "sweep_measures", "sweep_stats"]
 
 RANGE_BINS = np.array([0.0, 5.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 80.0, 120.0, 250.0])
 LABEL_MARGIN = 0.05   # m between a labelled object's surface and its box (per side)
@@ -163,49 +163,6 @@ def sweep_measures(real: SweepStats, sim: SweepStats) -> list[Measure]:
 
 
 # -- scenes ----------------------------------------------------------------------------------
-def car_parts(boxes: np.ndarray, rng: np.random.Generator, owner0: int = 0
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Simple multi-part vehicles (used until sim/vehicles.py provides them): per box (K,7)
-    a painted lower body, a glass cabin with a dark interior, roof, four tyres, plates, lights.
-
-    Returns part boxes (P,7), materials (P,), reflectance scale (P,), owner (P,)."""
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    k = len(boxes)
-    x, y, z, L, W, H, yaw = boxes.T
-    z0 = z - H / 2
-    tall = (H > 2.3) | (L > 6.0)                  # vans, trucks, buses: mostly painted body
-    belt = z0 + np.where(tall, 0.75, 0.55) * H
-    wr = np.where(tall, 0.5, 0.33)                # wheel radius
-    cab_l = L * np.where(tall, 0.9, 0.5)
-    cab_u = np.where(tall, 0.0, -0.05 * L)
-    paint = draw_object_reflectance(np.full(k, int(Material.CAR_PAINT)), rng) / MATERIALS[
-        Material.CAR_PAINT].refl_mean
-    one, zero = np.ones(k), np.zeros(k)
-    # (u, v, z_lo, z_hi, length, width, material, reflectance scale) per part, over vehicles
-    spec = [(zero, zero, z0 + 0.25, belt, L, W, Material.CAR_PAINT, paint),
-            (cab_u, zero, belt, z0 + 0.96 * H, cab_l, 0.9 * W, Material.GLASS, one),
-            # dark seats, head-rests, dashboard and pillars fill the cabin behind the glass
-            (cab_u, zero, belt - 0.1, z0 + 0.88 * H, 0.92 * cab_l, 0.84 * W, Material.CLOTHING,
-             0.12 * one),
-            (cab_u, zero, z0 + 0.96 * H, z0 + H, cab_l, 0.9 * W, Material.CAR_PAINT, paint)]
-    for su in (-1.0, 1.0):
-        for sv in (-1.0, 1.0):
-            spec.append((su * (L / 2 - 0.9), sv * (W / 2 - 0.12), z0, z0 + 2 * wr, 2 * wr,
-                         0.24 * one, Material.TYRE, one))
-            spec.append((su * (L / 2 + 0.005), sv * (W / 2 - 0.2), z0 + 0.6, z0 + 0.75,
-                         0.01 * one, 0.3 * one, Material.LIGHT, one))
-        spec.append((su * (L / 2 + 0.005), zero, z0 + 0.4, z0 + 0.52, 0.01 * one, 0.52 * one,
-                     Material.PLATE, one))
-    c, s = np.cos(yaw), np.sin(yaw)
-    parts = [np.column_stack([x + c * u - s * v, y + s * u + c * v, (lo + hi) / 2, pl, pw,
-                              hi - lo, yaw]) for u, v, lo, hi, pl, pw, _, _ in spec]
-    out = np.stack(parts, axis=1).reshape(-1, 7)           # vehicle-major
-    mats = np.tile([int(sp[6]) for sp in spec], k)
-    scale = np.stack([sp[7] for sp in spec], axis=1).reshape(-1)
-    owner = np.repeat(np.arange(k) + owner0, len(spec))
-    return out, mats.astype(np.int64), scale, owner.astype(np.int64)
-
-
 @dataclass
 class PlaneGround:
     """z = a x + b y + c, one material (asphalt), for the per-object part."""
@@ -225,25 +182,34 @@ class PlaneGround:
         return np.broadcast_to(n, (len(xy), 3))
 
 
-def _object_scene(sw: RealSweep, ground: PlaneGround, vehicle_cls: Sequence[str],
-                  rng: np.random.Generator) -> Scene:
-    is_veh = np.array([c in vehicle_cls or c in ("Van", "Truck", "Bus") for c in sw.classes],
-                      dtype=bool)
-    vb = sw.boxes[is_veh].copy() if len(sw.boxes) else np.zeros((0, 7))
+# Real dataset classes -> the generator's object classes (sim/vehicles.py); others: plain boxes.
+CLASS_MAP = {"car": "car", "van": "van", "truck": "truck", "bus": "bus", "tram": "bus",
+             "pedestrian": "pedestrian", "person_sitting": "pedestrian", "rider": "pedestrian",
+             "cyclist": "cyclist", "motor": "cyclist"}
+
+
+def _object_scene(sw: RealSweep, ground: PlaneGround, rng: np.random.Generator) -> Scene:
+    """Every labelled object of a real sweep built from the generator's parts (sim/vehicles.py)
+    at its labelled box; unknown classes (KITTI ``Misc``) as plain concrete boxes."""
+    from v2x_ahd_ros.sim.vehicles import vehicle_primitives
+
+    cls = [CLASS_MAP.get(c.lower()) for c in sw.classes]
+    known = np.array([c is not None for c in cls], dtype=bool)
+    vb = sw.boxes[known].copy() if len(sw.boxes) else np.zeros((0, 7))
     # Annotators draw boxes around the points with a small margin: the real surfaces lie a few
-    # centimetres inside. Model the vehicle inside its label (else range noise pushes about half
+    # centimetres inside. Model each object inside its label (else range noise pushes about half
     # of the surface points out of the box being counted).
     vb[:, 3:5] -= 2 * LABEL_MARGIN
     vb[:, 5] -= LABEL_MARGIN
     vb[:, 2] -= LABEL_MARGIN / 2
-    p, m, sc, own = car_parts(vb, rng)
-    other = sw.boxes[~is_veh] if len(sw.boxes) else np.zeros((0, 7))
-    boxes = np.vstack([p, other])
-    mats = np.concatenate([m, np.full(len(other), int(Material.CLOTHING))])
-    scale = np.concatenate([sc, np.ones(len(other))])
-    owner = np.concatenate([own, np.full(len(other), -1)])
-    return Scene(boxes=boxes, box_refl=np.zeros(len(boxes)), box_mat=mats, box_refl_scale=scale,
-                 box_owner=owner, ground=ground)
+    parts = vehicle_primitives(vb, [c for c in cls if c is not None], rng)
+    other = sw.boxes[~known] if len(sw.boxes) else np.zeros((0, 7))
+    boxes = np.vstack([parts.boxes, other])
+    mats = np.concatenate([parts.mat, np.full(len(other), int(Material.CONCRETE))])
+    scale = np.concatenate([parts.refl_scale, np.ones(len(other))])
+    owner = np.concatenate([parts.owner, np.full(len(other), -1)])
+    return Scene(boxes=boxes, box_refl=np.zeros(len(boxes)), box_mat=mats.astype(np.int64),
+                 box_refl_scale=scale, box_owner=owner.astype(np.int64), ground=ground)
 
 
 def fit_ground_plane(boxes: np.ndarray, fallback_z: float) -> PlaneGround:
@@ -273,7 +239,7 @@ def object_measures(sweeps: Sequence[RealSweep], sensor: SensorModel, dataset: s
         real_in = points_in_boxes(sw.points[:, :3].astype(np.float64), sw.boxes[sel])
         counts = np.zeros(len(sel))
         for _ in range(n_draws):
-            scene = _object_scene(sw, ground, vehicle_cls, rng)
+            scene = _object_scene(sw, ground, rng)
             s = cast(sensor, np.eye(4), scene, rng)
             sim_in = points_in_boxes(s.points[:, :3].astype(np.float64), sw.boxes[sel])
             counts += np.bincount(sim_in[sim_in >= 0], minlength=len(sel))[:len(sel)]
@@ -286,99 +252,29 @@ def object_measures(sweeps: Sequence[RealSweep], sensor: SensorModel, dataset: s
     return out
 
 
-def street_sweeps(sensor: SensorModel, n: int, seed0: int = 500, height: float | None = None
+def street_sweeps(sensor: SensorModel, n: int, seed0: int = 500, height: float | None = None,
+                  classes: Sequence[str] = ("car", "van", "truck", "bus")
                   ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``n`` sweeps (points, vehicle boxes in the sensor frame) of generated street scenes."""
+    """``n`` sweeps (points, boxes of ``classes`` in the sensor frame) of the generator's street
+    scenes (generator 2: parts, materials, ground, parked vehicles, pedestrians), seen from a
+    connected vehicle carrying ``sensor``; layouts cycle straight / cross / T-junction."""
     from v2x_ahd_ros.sim.scenario import Scenario, ScenarioConfig
 
     out = []
     layouts = ("straight", "cross", "tjunction")
     for k in range(n):
         cfg = ScenarioConfig(seed=seed0 + k, layout=layouts[k % 3], n_frames=1, n_cavs=1,
-                             vehicle_sensor=sensor,
+                             vehicle_sensor=sensor, generator=2,
                              vehicle_sensor_height=height or sensor.mount_height)
-        sc = Scenario(cfg)
-        rng = np.random.default_rng([seed0, k])
-        scene, T, vboxes, ego_parts = street_scene(sc, rng)
-        sw = cast(sensor, T, scene, rng, exclude_boxes=ego_parts)
+        fr = next(Scenario(cfg).frames())
+        T = fr.true_poses["cav_0"]
+        keep = np.array([c in classes for c in fr.gt_classes], dtype=bool)
+        vb = fr.gt_boxes[keep].copy() if len(fr.gt_boxes) else np.zeros((0, 7))
         Ti = np.linalg.inv(T)
-        vb = vboxes.copy()
         vb[:, :3] = vb[:, :3] @ Ti[:3, :3].T + Ti[:3, 3]
         vb[:, 6] = vb[:, 6] - np.arctan2(T[1, 0], T[0, 0])
-        out.append((sw.points, vb))
+        out.append((fr.points["cav_0"], vb))
     return out
-
-
-@dataclass
-class StreetGround:
-    """Flat ground with materials from the road network: asphalt with edge lines, sidewalk
-    bands beside the road, grass beyond."""
-
-    road_rects: np.ndarray
-    layout: str
-    sidewalk: float = 3.0
-
-    def height(self, xy: np.ndarray) -> np.ndarray:
-        return np.zeros(len(xy))
-
-    def normal(self, xy: np.ndarray) -> np.ndarray:
-        return np.broadcast_to(np.array([0.0, 0.0, 1.0]), (len(xy), 3))
-
-    def material(self, xy: np.ndarray) -> np.ndarray:
-        from v2x_ahd_ros.sim.roads import points_in_rects
-
-        on_road = points_in_rects(xy, self.road_rects)
-        near = points_in_rects(xy, self.road_rects, self.sidewalk)
-        mat = np.where(on_road, int(Material.ASPHALT),
-                       np.where(near, int(Material.SIDEWALK), int(Material.VEGETATION)))
-        rects = self.road_rects[:-1] if self.layout != "straight" else self.road_rects
-        for r in rects:   # a few road rectangles
-            c, s = np.cos(r[4]), np.sin(r[4])
-            dx, dy = xy[:, 0] - r[0], xy[:, 1] - r[1]
-            u, v = c * dx + s * dy, np.abs(-s * dx + c * dy)
-            line = (np.abs(u) <= r[2] / 2) & (v > r[3] / 2 - 0.35) & (v < r[3] / 2 - 0.2)
-            mat = np.where(line, int(Material.LANE_MARKING), mat)
-        return mat.astype(np.int64)
-
-
-def street_scene(sc: object, rng: np.random.Generator
-                 ) -> tuple[Scene, np.ndarray, np.ndarray, np.ndarray]:
-    """The generator's world at its current time as a material scene, seen from the first
-    agent: (scene, T_map_sensor, vehicle boxes (K,7) map frame, the ego's own part indices)."""
-    from v2x_ahd_ros.sim.world import REFL
-
-    tr, cl = sc.traffic, sc.clutter  # type: ignore[attr-defined]
-    act = np.flatnonzero(tr.active)
-    all_boxes = tr.boxes()
-    vboxes = all_boxes[act]
-    ego = sc.agents[0]  # type: ignore[attr-defined]
-    T = sc.sensor_pose(ego, all_boxes)  # type: ignore[attr-defined]
-    p, m, scl, own = car_parts(vboxes, rng)
-    ego_k = int(np.flatnonzero(act == ego.vehicle)[0]) if ego.vehicle >= 0 else -1
-    ego_parts = np.flatnonzero(own == ego_k)
-    kinds = np.array(cl.box_kind + [""] * (len(cl.boxes) - len(cl.box_kind)))
-    cb_mat = np.where(kinds == "wall", int(Material.CONCRETE), int(Material.BUILDING))
-    cb_scale = cl.box_refl / np.where(kinds == "wall", REFL["wall"], REFL["building"])
-    cyl = cl.cylinders
-    if len(cl.spheres) and len(cyl):
-        dist = np.hypot(cyl[:, None, 0] - cl.spheres[None, :, 0],
-                        cyl[:, None, 1] - cl.spheres[None, :, 1]).min(axis=1)
-        trunk = dist < 0.05
-    else:
-        trunk = np.zeros(len(cyl), dtype=bool)
-    cy_mat = np.where(trunk, int(Material.BARK), int(Material.POLE))
-    cy_scale = cl.cyl_refl / np.where(trunk, REFL["trunk"], REFL["pole"])
-    scene = Scene(
-        boxes=np.vstack([p, cl.boxes]), box_refl=np.zeros(len(p) + len(cl.boxes)),
-        box_mat=np.concatenate([m, cb_mat]), box_refl_scale=np.concatenate([scl, cb_scale]),
-        box_owner=np.concatenate([own, np.full(len(cl.boxes), -1)]),
-        cylinders=cyl, cyl_refl=np.zeros(len(cyl)), cyl_mat=cy_mat,
-        cyl_refl_scale=np.clip(cy_scale, 0.3, 3.0), cyl_owner=np.full(len(cyl), -1),
-        spheres=cl.spheres, sph_refl=np.zeros(len(cl.spheres)),
-        sph_mat=np.full(len(cl.spheres), int(Material.FOLIAGE)),
-        sph_refl_scale=cl.sph_refl / REFL["foliage"], sph_owner=np.full(len(cl.spheres), -1),
-        ground=StreetGround(sc.net.road_rects, sc.net.layout))  # type: ignore[attr-defined]
-    return scene, T, vboxes, ego_parts
 
 
 # -- real data -------------------------------------------------------------------------------
@@ -408,7 +304,7 @@ def load_real(root: str | Path) -> tuple[str, list[RealSweep]]:
                      f"(lidar/)")
 
 
-def report(root: str | Path, *, sensor: str | None = None, n_sim: int = 4,
+def report(root: str | Path, *, sensor: str | None = None, n_sim: int = 8,
            seed: int = 0) -> tuple[list[Measure], list[str]]:
     """All measures for one real folder; also the printable lines (last: the summary)."""
     dataset, sweeps = load_real(root)
@@ -425,7 +321,8 @@ def report(root: str | Path, *, sensor: str | None = None, n_sim: int = 4,
     for sw in sweeps:
         vb = sw.boxes[[c in vc for c in sw.classes]] if len(sw.boxes) else np.zeros((0, 7))
         real.add(sweep_stats(sw.points, vb))
-    for pts, vb in street_sweeps(sen, n_sim, seed0=500 + seed):
+    sim_cls = ("car",) if dataset == "kitti" else ("car", "van", "truck", "bus")
+    for pts, vb in street_sweeps(sen, n_sim, seed0=500 + seed, classes=sim_cls):
         if dataset == "kitti":
             # KITTI labels only the camera's field of view: count vehicles there alike.
             vb = vb[(vb[:, 0] > 0) & (np.abs(np.arctan2(vb[:, 1], vb[:, 0])) < np.deg2rad(45))]
