@@ -140,7 +140,11 @@ def sweep_stats(points: np.ndarray, vehicle_boxes: np.ndarray) -> SweepStats:
     return st
 
 
-def sweep_measures(real: SweepStats, sim: SweepStats) -> list[Measure]:
+def sweep_measures(real: SweepStats, sim: SweepStats, *, hist_tol: float = 0.10
+                   ) -> list[Measure]:
+    """The per-sweep measures of pooled real vs. pooled simulated statistics. ``hist_tol``: the
+    allowed total-variation distance of the range histograms (see :func:`histogram_tolerance`).
+    """
     out = [Measure("points per sweep", real.n / max(real.n_sweeps, 1),
                    sim.n / max(sim.n_sweeps, 1), 0.20, relative=True),
            Measure("ground share", real.n_ground / max(real.n, 1), sim.n_ground / max(sim.n, 1),
@@ -154,7 +158,7 @@ def sweep_measures(real: SweepStats, sim: SweepStats) -> list[Measure]:
     hr = real.hist / max(real.hist.sum(), 1)
     hs = sim.hist / max(sim.hist.sum(), 1)
     out.append(Measure("range histogram, total-variation distance (0 = identical)", 0.0,
-                       float(0.5 * np.abs(hr - hs).sum()), 0.10))
+                       float(0.5 * np.abs(hr - hs).sum()), hist_tol))
     for lo, hi in ((0, 10), (10, 20), (20, 50), (50, 250)):
         sel = (RANGE_BINS[:-1] >= lo) & (RANGE_BINS[1:] <= hi)
         out.append(Measure(f"range share {lo}-{hi} m", float(hr[sel].sum()),
@@ -162,24 +166,52 @@ def sweep_measures(real: SweepStats, sim: SweepStats) -> list[Measure]:
     return out
 
 
+def histogram_tolerance(real_sweeps: Sequence[SweepStats]) -> float:
+    """Allowed range-histogram distance: as far from the real pool as the real sweeps themselves
+    are (the largest total-variation distance of one real sweep to the pool), at least 0.05.
+    Scenes differ (an open road vs. a van parked beside the sensor): a single fixed number would
+    either pass anything or fail the real sweeps against each other."""
+    pool = np.sum([s.hist for s in real_sweeps], axis=0)
+    pool = pool / max(pool.sum(), 1)
+    tv = [0.5 * np.abs(s.hist / max(s.hist.sum(), 1) - pool).sum() for s in real_sweeps]
+    return float(max([0.05, *tv]))
+
+
 # -- scenes ----------------------------------------------------------------------------------
 @dataclass
 class PlaneGround:
-    """z = a x + b y + c, one material (asphalt), for the per-object part."""
+    """z = a x + b y + c (+ local corrections), asphalt, for the per-object part.
+
+    ``anchors`` (K, 2) / ``residual`` (K,): where the plane misses a labelled object's bottom, a
+    Gaussian-weighted correction (``sigma`` m) brings the ground to it, so a sloped real road
+    neither buries a car's wheels nor leaves it floating."""
 
     a: float = 0.0
     b: float = 0.0
     c: float = 0.0
+    anchors: np.ndarray | None = None
+    residual: np.ndarray | None = None
+    sigma: float = 4.0
 
     def height(self, xy: np.ndarray) -> np.ndarray:
-        return self.a * xy[:, 0] + self.b * xy[:, 1] + self.c
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        z = self.a * xy[:, 0] + self.b * xy[:, 1] + self.c
+        if self.anchors is None or len(self.anchors) == 0:
+            return z
+        d2 = ((xy[:, None, :] - self.anchors[None, :, :]) ** 2).sum(-1)
+        w = np.exp(-0.5 * d2 / self.sigma ** 2)
+        return z + (w * self.residual).sum(1) / (0.05 + w.sum(1))
 
     def material(self, xy: np.ndarray) -> np.ndarray:
         return np.full(len(xy), int(Material.ASPHALT), dtype=np.int64)
 
     def normal(self, xy: np.ndarray) -> np.ndarray:
-        n = np.array([-self.a, -self.b, 1.0]) / np.sqrt(self.a ** 2 + self.b ** 2 + 1.0)
-        return np.broadcast_to(n, (len(xy), 3))
+        e = 0.1
+        ex, ey = np.array([e, 0.0]), np.array([0.0, e])
+        gx = (self.height(xy + ex) - self.height(xy - ex)) / (2 * e)
+        gy = (self.height(xy + ey) - self.height(xy - ey)) / (2 * e)
+        n = np.column_stack([-gx, -gy, np.ones(len(xy))])
+        return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
 # Real dataset classes -> the generator's object classes (sim/vehicles.py); others: plain boxes.
@@ -213,12 +245,15 @@ def _object_scene(sw: RealSweep, ground: PlaneGround, rng: np.random.Generator) 
 
 
 def fit_ground_plane(boxes: np.ndarray, fallback_z: float) -> PlaneGround:
-    """Plane through the labelled boxes' bottom centres (least squares); flat if < 3 boxes."""
+    """Plane through the labelled boxes' bottom centres (least squares), with local corrections
+    to each bottom; flat at ``fallback_z`` with fewer than 3 boxes."""
     if len(boxes) < 3:
         return PlaneGround(0.0, 0.0, fallback_z)
+    bottom = boxes[:, 2] - boxes[:, 5] / 2
     A = np.column_stack([boxes[:, 0], boxes[:, 1], np.ones(len(boxes))])
-    a, b, c = np.linalg.lstsq(A, boxes[:, 2] - boxes[:, 5] / 2, rcond=None)[0]
-    return PlaneGround(float(a), float(b), float(c))
+    a, b, c = np.linalg.lstsq(A, bottom, rcond=None)[0]
+    res = bottom - A @ np.array([a, b, c])
+    return PlaneGround(float(a), float(b), float(c), boxes[:, :2].copy(), res)
 
 
 def object_measures(sweeps: Sequence[RealSweep], sensor: SensorModel, dataset: str,
@@ -318,16 +353,18 @@ def report(root: str | Path, *, sensor: str | None = None, n_sim: int = 8,
                          flat_height=sen.mount_height if dataset == "kitti" else None, seed=seed)
     real, sim = SweepStats(), SweepStats()
     vc = VEHICLE_CLASSES[dataset]
+    per_real = []
     for sw in sweeps:
         vb = sw.boxes[[c in vc for c in sw.classes]] if len(sw.boxes) else np.zeros((0, 7))
-        real.add(sweep_stats(sw.points, vb))
+        per_real.append(sweep_stats(sw.points, vb))
+        real.add(per_real[-1])
     sim_cls = ("car",) if dataset == "kitti" else ("car", "van", "truck", "bus")
     for pts, vb in street_sweeps(sen, n_sim, seed0=500 + seed, classes=sim_cls):
         if dataset == "kitti":
             # KITTI labels only the camera's field of view: count vehicles there alike.
             vb = vb[(vb[:, 0] > 0) & (np.abs(np.arctan2(vb[:, 1], vb[:, 0])) < np.deg2rad(45))]
         sim.add(sweep_stats(pts, vb))
-    ms += sweep_measures(real, sim)
+    ms += sweep_measures(real, sim, hist_tol=histogram_tolerance(per_real))
     lines += [m.line() for m in ms]
     lines.append(f"realism: {sum(m.passed for m in ms)}/{len(ms)} within tolerance")
     return ms, lines
