@@ -57,9 +57,10 @@ class KittiFrame:
 def read_velodyne(path: str | Path) -> np.ndarray:
     """(N, 4) float32 from a KITTI ``.bin`` (x, y, z, reflectance little-endian float32)."""
     path = Path(path)
+    size = path.stat().st_size
+    if size % 16:
+        raise ValueError(f"{path}: {size} bytes is not a whole number of 16-byte points")
     raw = np.fromfile(path, dtype="<f4")
-    if raw.size % 4:
-        raise ValueError(f"{path}: {raw.size * 4} bytes is not a whole number of 16-byte points")
     pts = raw.reshape(-1, 4).astype(np.float32)
     if not np.isfinite(pts).all():
         raise ValueError(f"{path}: non-finite values")

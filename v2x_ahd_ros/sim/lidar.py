@@ -354,7 +354,7 @@ def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.ra
     dirs[:, 2] = d_s[:, 2]
     n = len(dirs)
     if scene.ground is None:
-        with np.errstate(divide="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore"):
             t_ground = np.where(dirs[:, 2] < 0, -o[2] / dirs[:, 2], np.inf)
     else:
         t_ground = _hit_heightfield(o, dirs, scene.ground, sensor.max_range)

@@ -54,7 +54,7 @@ class Measure:
         return bool(abs(self.sim - self.real) <= lim + 1e-12)
 
     def line(self) -> str:
-        tol = f"+-{100 * self.tol:.0f} %" if self.relative else f"+-{self.tol:g}"
+        tol = f"+-{100 * self.tol:.0f} %" if self.relative else f"+-{self.tol:.3g}"
         return (f"{self.name}: real {self.real:.4g}, simulated {self.sim:.4g}, tolerance {tol}, "
                 f"{'pass' if self.passed else 'FAIL'}")
 
@@ -193,14 +193,32 @@ class PlaneGround:
     residual: np.ndarray | None = None
     sigma: float = 4.0
 
+    extent: float = 160.0             # m: the correction grid covers +-extent (1 m cells)
+
+    def __post_init__(self) -> None:
+        self._grid: np.ndarray | None = None
+        if self.anchors is not None and len(self.anchors):
+            # The correction is smooth: tabulate it once on a 1 m grid, interpolate per ray.
+            g = np.arange(-self.extent, self.extent + 1.0)
+            gx, gy = np.meshgrid(g, g, indexing="ij")
+            cells = np.column_stack([gx.ravel(), gy.ravel()])
+            d2 = ((cells[:, None, :] - self.anchors[None, :, :]) ** 2).sum(-1)
+            w = np.exp(-0.5 * d2 / self.sigma ** 2)
+            corr = (w * self.residual).sum(1) / (0.05 + w.sum(1))
+            self._grid = corr.reshape(len(g), len(g))
+
     def height(self, xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         z = self.a * xy[:, 0] + self.b * xy[:, 1] + self.c
-        if self.anchors is None or len(self.anchors) == 0:
+        if self._grid is None:
             return z
-        d2 = ((xy[:, None, :] - self.anchors[None, :, :]) ** 2).sum(-1)
-        w = np.exp(-0.5 * d2 / self.sigma ** 2)
-        return z + (w * self.residual).sum(1) / (0.05 + w.sum(1))
+        n = self._grid.shape[0]
+        u = np.clip(xy + self.extent, 0.0, n - 1.000001)
+        i, j = u[:, 0].astype(np.int64), u[:, 1].astype(np.int64)
+        fx, fy = u[:, 0] - i, u[:, 1] - j
+        G = self._grid
+        return z + ((1 - fx) * (1 - fy) * G[i, j] + fx * (1 - fy) * G[i + 1, j]
+                    + (1 - fx) * fy * G[i, j + 1] + fx * fy * G[i + 1, j + 1])
 
     def material(self, xy: np.ndarray) -> np.ndarray:
         return np.full(len(xy), int(Material.ASPHALT), dtype=np.int64)
