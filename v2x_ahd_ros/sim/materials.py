@@ -93,11 +93,11 @@ MATERIALS: dict[Material, MaterialProps] = {
     Material.FOLIAGE: MaterialProps(0.22, 0.06, 0.45, 0.3, 0.35, 0.05),
     Material.BARK: MaterialProps(0.15, 0.04, 0.25, 0.5),
     # Clear coat: a narrow mirror lobe; most cars are dark, a few white (large spread).
-    Material.CAR_PAINT: MaterialProps(0.05, 0.05, 0.30, 6.0, 0.0, 0.02, 1.0),
+    Material.CAR_PAINT: MaterialProps(0.045, 0.045, 0.30, 6.0, 0.0, 0.02, 1.0),
     # Windows: some rays go through (to the interior or the far side), some mirror away; most
     # return, dark (real cars are as dense at window height as below it, with ~85 % zero
     # intensity there: KITTI).
-    Material.GLASS: MaterialProps(0.05, 0.02, 0.30, 8.0, 0.30, 0.20, 1.0),
+    Material.GLASS: MaterialProps(0.03, 0.01, 0.30, 8.0, 0.30, 0.20, 1.0),
     Material.TYRE: MaterialProps(0.03, 0.01, 0.30, 1.0, 0.0, 0.15),
     # Retro-reflective sheeting / lamp reflex reflectors (saturate most receivers).
     Material.PLATE: MaterialProps(5.0, 1.0, 0.10, 0.2, 0.0, 0.0, 0.2),

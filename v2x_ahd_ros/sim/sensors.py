@@ -176,7 +176,8 @@ _VELODYNE = dict(min_range=0.9, dropout=0.005, xyz_step=0.0, intensity_noise_std
                  detect_width=0.55)
 
 # Hesai reports calibrated reflectivity (range-compensated, 0-255 with 255 for retro-reflectors)
-# with little additive noise: few exact zeros (the SUSTech sample: 1-2 %).
+# with little additive noise and a small baseline (a negative offset): a detected return reads
+# 1-4 rather than 0, exact zeros are rare (the SUSTech sample: 1-2 %).
 _HESAI = dict(min_range=0.3, dropout=0.005, xyz_step=0.0, intensity_noise_std=0.004,
               detect_width=0.55)
 
@@ -216,11 +217,11 @@ PRESETS: dict[str, SensorModel] = {
                       dropout=0.005, xyz_step=0.0, intensity_noise_std=0.02),
     "pandar40": _table("pandar40", _P40_EL, _P40_AZ, 0.2, 200.0, range_noise_std=0.01,
                        range_noise_per_m=0.0004, range_res=0.004, range_10pct=140.0,
-                       intensity_levels=255, intensity_gain=0.35, intensity_offset=0.0,
+                       intensity_levels=255, intensity_gain=0.35, intensity_offset=-0.008,
                        intensity_range_comp=200.0, **_HESAI),
     "pandar128": _table("pandar128", _pandar128(), None, 0.2, 200.0, range_noise_std=0.01,
                         range_noise_per_m=0.0004, range_res=0.004, range_10pct=200.0,
-                        intensity_levels=255, intensity_gain=0.35, intensity_offset=0.0,
+                        intensity_levels=255, intensity_gain=0.35, intensity_offset=-0.008,
                         intensity_range_comp=200.0, mount_height=5.0, **_HESAI),
 }
 PRESETS["hesai40"] = replace(PRESETS["pandar40"], name="hesai40", elevation_table=_H40_EL,
