@@ -367,6 +367,30 @@ def test_vehicle_parts_per_class_and_materials() -> None:
         vehicle_primitives(boxes[:, :6], classes, np.random.default_rng(0))
 
 
+def test_parts_cast_glass_passes_and_every_part_returns() -> None:
+    from v2x_ahd_ros.sim.lidar import PRESETS as ALL_PRESETS
+    from v2x_ahd_ros.sim.materials import Material as M
+    from v2x_ahd_ros.sim.vehicles import vehicle_primitives
+
+    boxes = np.array([[8.0, 0.0, 0.78, 4.5, 1.8, 1.56, 0.4],
+                      [-9.0, 3.0, 0.78, 4.2, 1.75, 1.5, 2.0]])
+    parts = vehicle_primitives(boxes, ["car", "car"], np.random.default_rng(0))
+    scene = Scene(boxes=parts.boxes, box_refl=np.zeros(len(parts)), box_mat=parts.mat,
+                  box_refl_scale=parts.refl_scale, box_owner=parts.owner)
+    sw = cast(ALL_PRESETS["hdl64e"], _pose(0, 0, 0, 1.73), scene, np.random.default_rng(1))
+    on = sw.owner >= 0
+    mats = sw.material[on]
+    assert set(np.bincount(sw.owner[on]).nonzero()[0].tolist()) == {0, 1}
+    for m in (M.CAR_PAINT, M.TYRE, M.PLATE, M.LIGHT, M.CLOTHING):
+        assert (mats == m).sum() > 10, m.name
+    # most rays meeting the windows pass (the seats behind them return more than the glass)
+    assert (mats == M.CLOTHING).sum() > (mats == M.GLASS).sum()
+    # hits carry the owner: every point of a car lies in its box
+    for k in (0, 1):
+        pm = sw.points[sw.owner == k].astype(np.float64) + [0, 0, 1.73, 0]
+        assert _in_box(pm, boxes[k], 0.1).all()
+
+
 def test_sizes_follow_published_statistics() -> None:
     from v2x_ahd_ros.sim.vehicles import SIZE_STATS, draw_size
 

@@ -6,13 +6,16 @@ Two benchmark recipes (``RECIPES``):
   test 3 x 80 frames; seeds train 1000-, val 2000-, test 3000-). Kept reachable by name
   (``v2x-ahd-sim benchmark --recipe v1``) so that old numbers can be reproduced.
 - ``v2`` (default): generator 2 (parts, ground, parked vehicles, pedestrians, cyclists, datasheet
-  sensors). train 36 x 40, val 12 x 30, test 12 x 30 frames; seeds train 1100-, val 2100-,
+  sensors). train 36 x 30, val 12 x 25, test 12 x 25 frames; seeds train 1100-, val 2100-,
   test 3100-. Why these sizes: frames 100 ms apart are strongly correlated, so a split's AP
   varies with the number of *scenarios* far more than with frames per scenario. 12 scenarios
   give every layout 4 times and every connected-vehicle count 2-5 once per layout (each
-  roadside-unit count 0-2 several times); with ~20-40 scored vehicles per frame that is ~10k
-  boxes per split. Train keeps the old recipe's frame budget order (1440 frames against 800)
-  spread over 3.6x more scenarios, which buys variety at the same CPU cost per epoch.
+  roadside-unit count 0-2 several times); with ~40-50 ground-truth vehicles per frame that is
+  ~13k boxes per split (v1: 3 scenarios). Train keeps about the old recipe's frame budget
+  (1080 frames against 800) spread over 3.6x more scenarios: more variety at a similar CPU
+  cost per epoch; a 128-beam roadside sweep is ~2.4 MB, so the frames per scenario are what
+  keeps the split's size (~4 GB train, ~1 GB val/test) and generation time (~1 s CPU per
+  frame) in reach of this machine.
 
 Splits never share a seed (train 1000-1999, val 2000-2999, test 3000-3999, both recipes inside
 those ranges and disjoint from each other). The road layout geometry (arm angles, lane count and
@@ -47,9 +50,9 @@ SPLITS: dict[str, SplitRecipe] = {          # recipe v1 (kept as it was)
     "test": SplitRecipe(seed0=3000, n_scenarios=3, n_frames=80),
 }
 SPLITS_V2: dict[str, SplitRecipe] = {
-    "train": SplitRecipe(seed0=1100, n_scenarios=36, n_frames=40),
-    "val": SplitRecipe(seed0=2100, n_scenarios=12, n_frames=30),
-    "test": SplitRecipe(seed0=3100, n_scenarios=12, n_frames=30),
+    "train": SplitRecipe(seed0=1100, n_scenarios=36, n_frames=30),
+    "val": SplitRecipe(seed0=2100, n_scenarios=12, n_frames=25),
+    "test": SplitRecipe(seed0=3100, n_scenarios=12, n_frames=25),
 }
 RECIPES: dict[str, dict[str, SplitRecipe]] = {"v1": SPLITS, "v2": SPLITS_V2}
 
