@@ -302,6 +302,26 @@ def test_cli_generate_and_recipes(tmp_path: Path) -> None:
     assert demo.seed in test_seeds and demo.seed not in seeds["train"]
 
 
+def test_cli_benchmark_recipes_never_mix(tmp_path: Path) -> None:
+    from v2x_ahd_ros.sim.cli import bag_generator
+
+    def bench(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "v2x_ahd_ros.sim.cli", "benchmark",
+                               "--out", str(tmp_path), "--split", "val", "--scenarios", "1",
+                               "--frames", "1", *args], capture_output=True, text=True,
+                              cwd=REPO, timeout=300)
+
+    res = bench()                                     # recipe v2 is the default
+    assert res.returncode == 0, res.stderr
+    bag = tmp_path / "val" / "val_000_cross"
+    assert bag_generator(bag) == 2 and "generator 2" in res.stdout
+    again = bench()
+    assert again.returncode == 0 and "exists, kept" in again.stdout
+    old = bench("--recipe", "v1")                     # never keeps a bag of the other recipe
+    assert old.returncode == 2 and "made by generator 2" in old.stderr
+    assert bag_generator(REPO / "bags" / "sample_train_000") == 1
+
+
 # -- generator 2: parts, sizes, traffic, ground, pedestrians, versions -----------------------
 def _corners_inside(parts: object, boxes: np.ndarray, tol: float = 1e-6) -> bool:
     """Every corner of every part box lies inside its owner's box."""

@@ -23,7 +23,7 @@ from v2x_ahd_ros.sim.recipes import RECIPES, SAMPLES, SPLITS, split_configs
 from v2x_ahd_ros.sim.roads import LAYOUTS
 from v2x_ahd_ros.sim.scenario import FrameData, Scenario, ScenarioConfig, write_scenario
 
-__all__ = ["main", "run_one"]
+__all__ = ["bag_generator", "main", "run_one"]
 
 
 class _Stats:
@@ -78,6 +78,16 @@ def run_one(name: str, cfg: ScenarioConfig, out: Path, *, force: bool = False) -
           f"{counts['frames']} frames in {wall:.1f} s, {size:.1f} MB -> {out}")
     print(f"  {st.line()}")
     return {**counts, "wall_s": wall, "size_mb": size}
+
+
+def bag_generator(bag: Path) -> int:
+    """The generator version a bag was written by (metadata custom_data; absent = 1)."""
+    import yaml
+
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text()) or {}
+    info = meta.get("rosbag2_bagfile_information", meta)
+    custom = info.get("custom_data") or {}
+    return int(custom.get("v2x_ahd_ros.generator", 1))
 
 
 def _add_generate(p: argparse.ArgumentParser) -> None:
@@ -168,6 +178,11 @@ def main(argv: list[str] | None = None) -> int:
                                                recipe=a.recipe):
                     out = a.out / sp / name
                     if out.exists() and not a.force and (out / "metadata.yaml").exists():
+                        had = bag_generator(out)
+                        if had != cfg.generator:
+                            raise ValueError(f"{out}: made by generator {had}, recipe "
+                                             f"{a.recipe} needs {cfg.generator}; use another "
+                                             "--out or --force")
                         print(f"{name}: exists, kept (use --force to regenerate)")
                         continue
                     run_one(name, cfg, out, force=True)
