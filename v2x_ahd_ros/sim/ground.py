@@ -40,9 +40,8 @@ class Ground:
     def _arms(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(A, N) along-arm coordinate u (from the centre), lateral v, and the arm mask."""
         ang = self.net.arm_angles
-        c, s = np.cos(ang)[:, None], np.sin(ang)[:, None]
-        u = c * xy[None, :, 0] + s * xy[None, :, 1]
-        v = -s * xy[None, :, 0] + c * xy[None, :, 1]
+        u = (xy @ np.stack([np.cos(ang), np.sin(ang)])).T
+        v = (xy @ np.stack([-np.sin(ang), np.cos(ang)])).T
         return u, v, u >= 0
 
     def height(self, xy: np.ndarray) -> np.ndarray:
@@ -51,14 +50,18 @@ class Ground:
         h = xy @ self.grade
         if len(self.waves):
             w = self.waves
-            h = h + (w[:, 0] * np.sin(xy @ w[:, 1:3].T + w[:, 3])).sum(axis=1)
-        half = self.net.road_half_width
-        u, v, _ = self._arms(xy)
+            h += np.sin(xy @ w[:, 1:3].T + w[:, 3]) @ w[:, 0]
+        if self.crown == 0:
+            return h
         # Parabolic crown across every arm, tapered to zero behind the centre so that arms
-        # meet continuously in the junction; the highest arm wins.
-        taper = np.clip(u / half + 1.0, 0.0, 1.0)
-        cr = self.crown * np.clip(1.0 - (v / half) ** 2, 0.0, None) * taper
-        return h + cr.max(axis=0)
+        # meet continuously in the junction; the highest arm wins. (N, A) matrix products keep
+        # this cheap: the cast evaluates it a few times per ray.
+        inv = 1.0 / self.net.road_half_width
+        ang = self.net.arm_angles
+        taper = np.clip(xy @ (np.stack([np.cos(ang), np.sin(ang)]) * inv) + 1.0, 0.0, 1.0)
+        q = xy @ (np.stack([-np.sin(ang), np.cos(ang)]) * inv)
+        cr = np.clip(1.0 - q * q, 0.0, None) * taper
+        return h + self.crown * cr.max(axis=1)
 
     def normal(self, xy: np.ndarray, eps: float = 0.05) -> np.ndarray:
         """(N, 2) -> (N, 3) unit normals (central differences of ``height``)."""
