@@ -589,3 +589,25 @@ def test_v2_recipe_splits() -> None:
     assert not (seeds["train"] & seeds["test"])
     with pytest.raises(ValueError, match="recipe"):
         split_configs("val", recipe="v9")
+
+
+@pytest.mark.parametrize("layout", ["cross", "straight"])
+def test_v2_vehicles_never_overlap_parked_kerbs_or_clutter(layout: str) -> None:
+    sc = Scenario(_cfg(seed=1, layout=layout, n_vehicles=50, n_frames=1, n_rsus=0, generator=2))
+    nv, n_p = len(sc.traffic.s), len(sc.parked.classes)
+    assert n_p > 0 or sc.net.parking == 0
+    veh = np.zeros(nv + n_p + len(sc.actors), dtype=bool)
+    veh[:nv + n_p] = True
+    static = np.vstack([sc.kerbs, sc.clutter.boxes])[:, [0, 1, 3, 4, 6]]
+    moved = np.zeros(nv)
+    for _ in range(40):
+        obj, active = sc.object_boxes()
+        b = obj[active & veh][:, [0, 1, 3, 4, 6]]
+        ov = rects_overlap(b, b)
+        np.fill_diagonal(ov, False)
+        assert not ov.any()
+        assert not rects_overlap(b, static).any()
+        s0 = sc.traffic.s.copy()
+        sc.traffic.step()
+        moved += np.abs(sc.traffic.s - s0)
+    assert (moved > 5.0).mean() > 0.4                 # traffic flows past the parked cars
