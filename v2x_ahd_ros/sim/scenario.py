@@ -52,7 +52,8 @@ def _default_sensors() -> tuple[SensorModel, SensorModel]:
     return (PRESETS[veh] if isinstance(veh, str) else veh,
             PRESETS[rsu] if isinstance(rsu, str) else rsu)
 
-__all__ = ["AgentSpec", "FrameData", "Scenario", "ScenarioConfig", "write_scenario"]
+__all__ = ["AgentSpec", "FrameData", "Scenario", "ScenarioConfig", "WorldScene",
+           "write_scenario"]
 
 FRAME_NS = 100_000_000           # 10 Hz
 START_NS = 1_700_000_000_000_000_000
@@ -138,6 +139,29 @@ class FrameData:
     gt_classes: list[str]
     gt_points: np.ndarray                # (K,) points on each object, all agents together
     sweep_stamps: dict[str, int] = field(default_factory=dict)   # capture time per agent
+
+
+@dataclass
+class WorldScene:
+    """Generator 2's world at one instant (``Scenario.world_scene``).
+
+    ``scene``: the Scene to cast into; ``objects`` (N, 7) every object (moving, parked,
+    pedestrians, cyclists; z = centre); the first ``n_part_boxes`` scene boxes are object parts,
+    part k of object ``part_object[k]`` and of candidate GT row ``part_row[k]``; ``gt_boxes``,
+    ``gt_ids``, ``gt_classes``: the active objects (the ground-truth candidates)."""
+
+    scene: Scene
+    objects: np.ndarray
+    part_object: np.ndarray
+    n_part_boxes: int
+    part_row: np.ndarray
+    gt_boxes: np.ndarray
+    gt_ids: np.ndarray
+    gt_classes: list[str]
+
+    def own_parts(self, vehicle: int) -> np.ndarray | None:
+        """Scene box indices of object ``vehicle``'s parts (a sensor never sees its own car)."""
+        return np.flatnonzero(self.part_object == vehicle) if vehicle >= 0 else None
 
 
 def _se2(x: float, y: float, yaw: float, z: float) -> np.ndarray:
@@ -339,9 +363,13 @@ class Scenario:
         return ids, [*tr.class_names(np.arange(len(tr.s))), *self.parked.classes,
                      *self.actors.class_names()]
 
-    def _capture_v2(self) -> tuple[dict, dict, np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    def world_scene(self) -> WorldScene:
+        """Generator 2: the world at the current time as one material Scene (objects from
+        parts with owners = candidate GT rows, kerbs, clutter, the ground), shared by every
+        agent's cast. The realism report and tools may cast into it with ``sensor_pose``."""
         cl, gr = self.clutter, self.ground
-        assert gr is not None
+        if gr is None:
+            raise ValueError("world_scene needs generator 2 (this scenario is generator 1)")
         obj, active = self.object_boxes()
         ids_all, cls_all = self.object_ids_classes()
         cand = np.flatnonzero(active)
@@ -377,18 +405,23 @@ class Scenario:
             spheres=cl.spheres, sph_refl=mean[sph_mat], sph_mat=sph_mat,
             ground=gr if CAST_HAS_GROUND else None,
             ground_refl=lambda xy: mean[gr.material(xy)])
+        return WorldScene(scene=scene, objects=obj, part_object=parts.owner,
+                          n_part_boxes=n_parts, part_row=owner_row, gt_boxes=obj[cand],
+                          gt_ids=ids_all[cand], gt_classes=[cls_all[i] for i in cand])
+
+    def _capture_v2(self) -> tuple[dict, dict, np.ndarray, np.ndarray, np.ndarray, list[str]]:
+        ws = self.world_scene()
         pts, poses = {}, {}
-        counts = np.zeros((len(self.agents), len(cand)), dtype=np.int64)
+        counts = np.zeros((len(self.agents), len(ws.gt_ids)), dtype=np.int64)
         for k, a in enumerate(self.agents):   # a handful of agents
-            T = self.sensor_pose(a, obj)
-            ex_b = np.flatnonzero(parts.owner == a.vehicle) if a.vehicle >= 0 else None
+            T = self.sensor_pose(a, ws.objects)
             ex_c = np.array([a.mast]) if a.mast >= 0 else None
-            sw = cast(a.sensor, T, scene, self.rng_sensor, exclude_boxes=ex_b,
-                      exclude_cylinders=ex_c)
+            sw = cast(a.sensor, T, ws.scene, self.rng_sensor,
+                      exclude_boxes=ws.own_parts(a.vehicle), exclude_cylinders=ex_c)
             pts[a.name], poses[a.name] = sw.points, T
-            h = sw.hit[(sw.hit >= 0) & (sw.hit < n_parts)]
-            counts[k] = np.bincount(owner_row[h], minlength=len(cand))
-        return pts, poses, counts, obj[cand], ids_all[cand], [cls_all[i] for i in cand]
+            h = sw.hit[(sw.hit >= 0) & (sw.hit < ws.n_part_boxes)]
+            counts[k] = np.bincount(ws.part_row[h], minlength=len(ws.gt_ids))
+        return pts, poses, counts, ws.gt_boxes, ws.gt_ids, ws.gt_classes
 
     def frames(self) -> Iterator[FrameData]:
         """Stream the scenario frame by frame (10 Hz)."""
