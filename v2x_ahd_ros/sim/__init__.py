@@ -3,6 +3,7 @@
 from v2x_ahd_ros.sim.lidar import PRESETS, Scene, SensorModel, cast
 from v2x_ahd_ros.sim.noise import NoiseConfig
 from v2x_ahd_ros.sim.scenario import FrameData, Scenario, ScenarioConfig, write_scenario
+from v2x_ahd_ros.sim.vehicles import VehicleParts, vehicle_primitives
 
 __all__ = ["PRESETS", "FrameData", "NoiseConfig", "Scenario", "ScenarioConfig", "Scene",
-           "SensorModel", "cast", "write_scenario"]
+           "SensorModel", "VehicleParts", "cast", "vehicle_primitives", "write_scenario"]
