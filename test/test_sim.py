@@ -302,6 +302,26 @@ def test_cli_generate_and_recipes(tmp_path: Path) -> None:
     assert demo.seed in test_seeds and demo.seed not in seeds["train"]
 
 
+def test_cli_benchmark_recipes_never_mix(tmp_path: Path) -> None:
+    from v2x_ahd_ros.sim.cli import bag_generator
+
+    def bench(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "v2x_ahd_ros.sim.cli", "benchmark",
+                               "--out", str(tmp_path), "--split", "val", "--scenarios", "1",
+                               "--frames", "1", *args], capture_output=True, text=True,
+                              cwd=REPO, timeout=300)
+
+    res = bench()                                     # recipe v2 is the default
+    assert res.returncode == 0, res.stderr
+    bag = tmp_path / "val" / "val_000_cross"
+    assert bag_generator(bag) == 2 and "generator 2" in res.stdout
+    again = bench()
+    assert again.returncode == 0 and "exists, kept" in again.stdout
+    old = bench("--recipe", "v1")                     # never keeps a bag of the other recipe
+    assert old.returncode == 2 and "made by generator 2" in old.stderr
+    assert bag_generator(REPO / "bags" / "sample_train_000") == 1
+
+
 # -- generator 2: parts, sizes, traffic, ground, pedestrians, versions -----------------------
 def _corners_inside(parts: object, boxes: np.ndarray, tol: float = 1e-6) -> bool:
     """Every corner of every part box lies inside its owner's box."""
@@ -365,6 +385,30 @@ def test_vehicle_parts_per_class_and_materials() -> None:
         vehicle_primitives(boxes[:1], ["tram"], np.random.default_rng(0))
     with pytest.raises(ValueError, match=r"\(N, 7\)"):
         vehicle_primitives(boxes[:, :6], classes, np.random.default_rng(0))
+
+
+def test_parts_cast_glass_passes_and_every_part_returns() -> None:
+    from v2x_ahd_ros.sim.lidar import PRESETS as ALL_PRESETS
+    from v2x_ahd_ros.sim.materials import Material as M
+    from v2x_ahd_ros.sim.vehicles import vehicle_primitives
+
+    boxes = np.array([[8.0, 0.0, 0.78, 4.5, 1.8, 1.56, 0.4],
+                      [-9.0, 3.0, 0.78, 4.2, 1.75, 1.5, 2.0]])
+    parts = vehicle_primitives(boxes, ["car", "car"], np.random.default_rng(0))
+    scene = Scene(boxes=parts.boxes, box_refl=np.zeros(len(parts)), box_mat=parts.mat,
+                  box_refl_scale=parts.refl_scale, box_owner=parts.owner)
+    sw = cast(ALL_PRESETS["hdl64e"], _pose(0, 0, 0, 1.73), scene, np.random.default_rng(1))
+    on = sw.owner >= 0
+    mats = sw.material[on]
+    assert set(np.bincount(sw.owner[on]).nonzero()[0].tolist()) == {0, 1}
+    for m in (M.CAR_PAINT, M.TYRE, M.PLATE, M.LIGHT, M.CLOTHING):
+        assert (mats == m).sum() > 10, m.name
+    # most rays meeting the windows pass (the seats behind them return more than the glass)
+    assert (mats == M.CLOTHING).sum() > (mats == M.GLASS).sum()
+    # hits carry the owner: every point of a car lies in its box
+    for k in (0, 1):
+        pm = sw.points[sw.owner == k].astype(np.float64) + [0, 0, 1.73, 0]
+        assert _in_box(pm, boxes[k], 0.1).all()
 
 
 def test_sizes_follow_published_statistics() -> None:
@@ -545,3 +589,25 @@ def test_v2_recipe_splits() -> None:
     assert not (seeds["train"] & seeds["test"])
     with pytest.raises(ValueError, match="recipe"):
         split_configs("val", recipe="v9")
+
+
+@pytest.mark.parametrize("layout", ["cross", "straight"])
+def test_v2_vehicles_never_overlap_parked_kerbs_or_clutter(layout: str) -> None:
+    sc = Scenario(_cfg(seed=1, layout=layout, n_vehicles=50, n_frames=1, n_rsus=0, generator=2))
+    nv, n_p = len(sc.traffic.s), len(sc.parked.classes)
+    assert n_p > 0 or sc.net.parking == 0
+    veh = np.zeros(nv + n_p + len(sc.actors), dtype=bool)
+    veh[:nv + n_p] = True
+    static = np.vstack([sc.kerbs, sc.clutter.boxes])[:, [0, 1, 3, 4, 6]]
+    moved = np.zeros(nv)
+    for _ in range(40):
+        obj, active = sc.object_boxes()
+        b = obj[active & veh][:, [0, 1, 3, 4, 6]]
+        ov = rects_overlap(b, b)
+        np.fill_diagonal(ov, False)
+        assert not ov.any()
+        assert not rects_overlap(b, static).any()
+        s0 = sc.traffic.s.copy()
+        sc.traffic.step()
+        moved += np.abs(sc.traffic.s - s0)
+    assert (moved > 5.0).mean() > 0.4                 # traffic flows past the parked cars
