@@ -94,10 +94,9 @@ MATERIALS: dict[Material, MaterialProps] = {
     Material.BARK: MaterialProps(0.15, 0.04, 0.25, 0.5),
     # Clear coat: a narrow mirror lobe; most cars are dark, a few white (large spread).
     Material.CAR_PAINT: MaterialProps(0.045, 0.045, 0.30, 6.0, 0.0, 0.02, 1.0),
-    # Windows: some rays go through (to the interior or the far side), some mirror away; most
-    # return, dark (real cars are as dense at window height as below it, with ~85 % zero
-    # intensity there: KITTI).
-    Material.GLASS: MaterialProps(0.03, 0.01, 0.30, 8.0, 0.30, 0.20, 1.0),
+    # Windows: most rays go through (to the seats or the far side) or mirror away (3 in 4);
+    # the rest return, dark (KITTI's cars are dense at window height too, ~85 % zero there).
+    Material.GLASS: MaterialProps(0.03, 0.01, 0.30, 8.0, 0.60, 0.35, 1.0),
     Material.TYRE: MaterialProps(0.03, 0.01, 0.30, 1.0, 0.0, 0.15),
     # Retro-reflective sheeting / lamp reflex reflectors (saturate most receivers).
     Material.PLATE: MaterialProps(5.0, 1.0, 0.10, 0.2, 0.0, 0.0, 0.2),
