@@ -206,3 +206,26 @@ def test_sweep_time_ring_owner() -> None:
     assert (np.minimum(sw.time[back], 0.1 - sw.time[back]) < 0.003).all()
     assert (sw.owner[front] == 7).all() and (sw.owner[back] == -1).all()
     assert sw.ring.min() >= 0 and sw.ring.max() < 16
+
+
+def test_motion_during_sweep_skews_points() -> None:
+    """A sensor driving forward at 15 m/s: a wall ahead (fired mid-sweep) stays put, a wall
+    behind (fired at the start / end of the sweep) is displaced by v * 0.05 s = 0.75 m."""
+    s = replace(PRESETS["vlp16"], range_noise_std=0.0, range_noise_per_m=0.0, range_res=0.0)
+    walls = Scene(boxes=np.array([[20.5, 0, 0, 1, 40, 40, 0], [-20.5, 0, 0, 1, 40, 40, 0]]),
+                  box_refl=np.zeros(2), box_mat=np.full(2, int(Material.BUILDING)))
+    still = cast(s, _pose(), walls, np.random.default_rng(7))
+    moving = cast(s, _pose(), walls, np.random.default_rng(7), motion=(15.0, 0.0, 0.0))
+    assert np.array_equal(still.hit, moving.hit)
+    ahead = (still.hit == 0) & (np.abs(still.points[:, 1]) < 0.5)
+    behind = (still.hit == 1) & (np.abs(still.points[:, 1]) < 0.5)
+    assert np.allclose(moving.points[ahead, 0], still.points[ahead, 0], atol=0.02)
+    shift = moving.points[behind, 0] - still.points[behind, 0]
+    assert np.allclose(np.abs(shift), 0.75, atol=0.03)
+    # just after the start (rear, left side) the sensor is still 0.75 m short of its mid-sweep
+    # position, so the rear wall reads nearer; just before the end (rear, right side), farther
+    left = behind & (still.points[:, 1] > 0)
+    right = behind & (still.points[:, 1] < 0)
+    assert left.any() and right.any()
+    assert (moving.points[left, 0] > still.points[left, 0] + 0.7).all()
+    assert (moving.points[right, 0] < still.points[right, 0] - 0.7).all()

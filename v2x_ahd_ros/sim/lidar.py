@@ -336,12 +336,19 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
 
 def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.random.Generator,
          *, exclude_boxes: np.ndarray | None = None,
-         exclude_cylinders: np.ndarray | None = None) -> Sweep:
+         exclude_cylinders: np.ndarray | None = None,
+         motion: tuple[float, float, float] | None = None) -> Sweep:
     """One sweep of ``sensor`` at pose ``T_map_sensor`` (rotation about z only) into ``scene``.
 
     ``exclude_*``: indices of primitives the sensor cannot see (its own vehicle or mast).
     Returns points (N, 4) float32 in the sensor frame and, per point, the box index it hit, the
     owner, material, firing time, ring and a ground flag.
+
+    ``motion = (vx, vy, yaw_rate)`` (m/s, rad/s, in the sensor frame): the sensor moves during
+    the sweep. ``T_map_sensor`` is its pose at mid-sweep (when it faces forward); a point fired
+    at time t is reported in the frame the sensor had at t, as a real driver does before any
+    de-skew (the rays themselves are cast from the mid-sweep pose: an approximation within
+    v * 0.05 s of the exact origin).
     """
     T = np.asarray(T_map_sensor, dtype=np.float64)
     o = T[:3, 3]
@@ -463,9 +470,12 @@ def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.ra
     if sensor.intensity_levels > 0:
         inten = np.round(inten * sensor.intensity_levels) / sensor.intensity_levels
     out = np.empty((int(keep.sum()), 4), dtype=np.float32)
-    out[:, :3] = pts[keep]
-    out[:, 3] = inten[keep]
     g, idx, mat = g[keep], idx[keep], mat[keep]
+    pts = pts[keep]
+    if motion is not None:
+        pts = _skew(pts, _fire_times(sensor)[idx] - 0.5 / sensor.rotation_hz, motion)
+    out[:, :3] = pts
+    out[:, 3] = inten[keep]
     hit = np.where((g >= 0) & (g < nb), g, NONE)
     if scene.box_owner is None and scene.cyl_owner is None and scene.sph_owner is None:
         own = hit.copy()
@@ -474,6 +484,19 @@ def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.ra
     return Sweep(points=out, hit=hit, owner=own.astype(np.int64), material=mat,
                  time=_fire_times(sensor)[idx].astype(np.float32),
                  ring=idx // sensor.n_azimuth, ground=g == GROUND)
+
+
+def _skew(pts: np.ndarray, dt: np.ndarray, motion: tuple[float, float, float]) -> np.ndarray:
+    """Points seen from the mid-sweep frame -> each in the frame the sensor had ``dt`` later."""
+    vx, vy, w = (float(x) for x in motion)
+    th = w * dt
+    x = pts[:, 0] - vx * dt
+    y = pts[:, 1] - vy * dt
+    c, s = np.cos(th), np.sin(th)
+    out = pts.copy()
+    out[:, 0] = c * x + s * y
+    out[:, 1] = -s * x + c * y
+    return out
 
 
 def _legacy_effects(sensor: SensorModel, d_s: np.ndarray, idx: np.ndarray, t: np.ndarray,
