@@ -10,8 +10,8 @@ Two benchmark recipes (``RECIPES``):
   test 3100-. Why these sizes: frames 100 ms apart are strongly correlated, so a split's AP
   varies with the number of *scenarios* far more than with frames per scenario. 12 scenarios
   give every layout 4 times and every connected-vehicle count 2-5 once per layout (each
-  roadside-unit count 0-2 several times); with ~40-50 ground-truth vehicles per frame that is
-  ~13k boxes per split (v1: 3 scenarios). Train keeps about the old recipe's frame budget
+  roadside-unit count 0-2 several times); with ~58 ground-truth vehicles per frame that is
+  ~17k boxes per split (v1: 3 scenarios). Train keeps about the old recipe's frame budget
   (1080 frames against 800) spread over 3.6x more scenarios: more variety at a similar CPU
   cost per epoch; a 128-beam roadside sweep is ~2.4 MB, so the frames per scenario are what
   keeps the split's size (~4 GB train, ~1 GB val/test) and generation time (~1 s CPU per

@@ -182,7 +182,7 @@ class Scenario:
         v2 = cfg.generator >= 2
         parking = 0.0
         if v2 and cfg.parking:   # no strip / parallel only / deep enough for echelon parking
-            parking = float(rng.choice([0.0, 2.6, 5.4], p=[0.2, 0.35, 0.45]))
+            parking = float(rng.choice([0.0, 2.6, 5.4], p=[0.1, 0.25, 0.65]))
         self.net: RoadNetwork = build_network(cfg.layout, rng, parking=parking)
         self.ground: Ground | None = None
         if v2:

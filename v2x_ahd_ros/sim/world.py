@@ -402,7 +402,7 @@ def park_vehicles(net: RoadNetwork, rng: np.random.Generator, *, reach: float = 
         u = np.array([np.cos(ang), np.sin(ang)])
         n = np.array([-u[1], u[0]])
         for side in (-1.0, 1.0):
-            angled = net.parking >= 4.5 and rng.uniform() < 0.6
+            angled = net.parking >= 4.5 and rng.uniform() < 0.7
             theta = np.deg2rad(rng.uniform(20.0, 70.0)) if angled else 0.0
             occ = rng.uniform(*occupancy)
             d = start + rng.uniform(0.0, 4.0)
