@@ -38,7 +38,7 @@ from typing import Protocol
 
 import numpy as np
 
-from v2x_ahd_ros.sim.materials import Material, props_array
+from v2x_ahd_ros.sim.materials import MAX_REFL, Material, props_array
 from v2x_ahd_ros.sim.sensors import DEFAULT_RSU_SENSOR, DEFAULT_VEHICLE_SENSOR, PRESETS, SensorModel
 
 __all__ = ["DEFAULT_RSU_SENSOR", "DEFAULT_VEHICLE_SENSOR", "GROUND", "NONE", "PRESETS", "Ground",
@@ -52,6 +52,7 @@ _TEXTURE = props_array("texture_std")
 _INC_EXP = props_array("incidence_exp")
 _PASS = props_array("pass_prob")
 _DROP = props_array("drop_prob")
+_DET_EXP = props_array("detect_exp")
 
 
 class Ground(Protocol):
@@ -353,7 +354,7 @@ def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.ra
     dirs[:, 2] = d_s[:, 2]
     n = len(dirs)
     if scene.ground is None:
-        with np.errstate(divide="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore"):
             t_ground = np.where(dirs[:, 2] < 0, -o[2] / dirs[:, 2], np.inf)
     else:
         t_ground = _hit_heightfield(o, dirs, scene.ground, sensor.max_range)
@@ -499,9 +500,11 @@ def _physics_effects(sensor: SensorModel, d_s: np.ndarray, idx: np.ndarray, t: n
     k = np.where(has, _INC_EXP[m], 1.0)
     tex = np.where(has, _TEXTURE[m], 0.1)
     # Per-return texture: multiplicative (reflectance stays positive).
-    refl = np.clip(refl * np.exp(tex * rng.standard_normal(len(idx)) - 0.5 * tex ** 2), 0.0, 1.0)
-    cosk = np.clip(cos, 1e-3, 1.0) ** k
-    signal = refl * cosk / np.maximum(t, 0.1) ** 2
+    refl = np.clip(refl * np.exp(tex * rng.standard_normal(len(idx)) - 0.5 * tex ** 2), 0.0,
+                   MAX_REFL)
+    cos = np.clip(cos, 1e-3, 1.0)
+    cosk = cos ** k                                   # reported intensity's angle dependence
+    signal = refl * cos ** np.where(has, _DET_EXP[m], 1.0) / np.maximum(t, 0.1) ** 2
     s50 = 0.1 / sensor.range_10pct ** 2
     with np.errstate(divide="ignore"):
         lnr = np.log(np.maximum(signal, 1e-30) / s50)
@@ -516,6 +519,8 @@ def _physics_effects(sensor: SensorModel, d_s: np.ndarray, idx: np.ndarray, t: n
         r = np.round(r / sensor.range_res) * sensor.range_res
     pts = d_s[idx] * r[:, None]
     comp = np.minimum(1.0, (sensor.intensity_range_comp / np.maximum(t, 0.1)) ** 2)
-    inten = sensor.intensity_gain * refl * cosk * comp - sensor.intensity_offset
+    gain = sensor.intensity_gain * sensor.beam_gains()[idx // sensor.n_azimuth]
+    inten = gain * refl * cosk * comp - sensor.intensity_offset
     inten = inten + rng.normal(0.0, sensor.intensity_noise_std, len(idx))
+    inten = np.where(inten < sensor.intensity_floor, 0.0, inten)
     return pts, np.clip(inten, 0.0, 1.0), keep

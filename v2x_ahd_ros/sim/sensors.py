@@ -16,9 +16,10 @@ it stays bit-identical) or a *datasheet* model (``physics=True``) with:
   10 % Lambertian target at normal incidence at ``range_10pct`` (the datasheet's "range at 10 %
   reflectivity"); so drop depends on range, incidence and reflectance, never uniform;
 - reported intensity ``gain * refl * cos**k * min(1, (r_comp / r)**2) - offset`` + noise, clipped
-  to [0, 1] and quantized to ``intensity_levels`` (KITTI's export: 100 levels 0.00-0.99; Velodyne /
-  Hesai / Ouster 8-bit: 255). Weak returns fall below the offset: real sweeps' zero-intensity
-  returns (KITTI ~10 %);
+  to [0, 1], values under ``intensity_floor`` reported as 0 (KITTI has 10 % zeros and almost
+  nothing at 0.01-0.02), and quantized to ``intensity_levels`` (KITTI's export: 100 levels,
+  0.00-0.99; Velodyne / Hesai / Ouster 8-bit: 255). Weak returns fall below the offset: real
+  sweeps' zero-intensity returns (KITTI ~10 %);
 - ranges quantized to ``range_res`` (the sensor's distance granularity).
 
 Sources (numbers typed from the manufacturers' published tables): HDL-64E S2 (+2 .. -24.8 deg,
@@ -70,8 +71,10 @@ class SensorModel:
     detect_width: float = 0.5          # width of the detection sigmoid in ln(signal)
     intensity_gain: float = 1.0
     intensity_offset: float = 0.0
+    intensity_floor: float = 0.0       # reported intensities below this read exactly 0
     intensity_range_comp: float = 30.0  # m: the sensor compensates 1/r^2 up to this range
     mount_height: float = 1.8          # m above ground, typical for this sensor
+    beam_gain_spread: float = 0.0      # per-laser intensity gain spread (uncalibrated units)
 
     def __post_init__(self) -> None:
         if self.elevation_table is not None:
@@ -113,6 +116,15 @@ class SensorModel:
         if self.elevation_table is None or self.azimuth_offsets is None:
             return np.zeros(self.n_beams)
         return np.deg2rad(np.asarray(self.azimuth_offsets, dtype=np.float64)[self._order()])
+
+    def beam_gains(self) -> np.ndarray:
+        """(n_beams,) multiplicative intensity gain per laser, fixed per sensor model (a unit's
+        lasers differ: the rings of equal-reflectance ground show it)."""
+        if self.beam_gain_spread <= 0:
+            return np.ones(self.n_beams)
+        rng = np.random.default_rng(list(self.name.encode()))
+        sig = self.beam_gain_spread
+        return np.exp(sig * rng.standard_normal(self.n_beams) - 0.5 * sig ** 2)
 
     def azimuths(self) -> np.ndarray:
         res = np.deg2rad(self.azimuth_res_deg)
@@ -163,6 +175,12 @@ def _table(name: str, el: tuple[float, ...], az: tuple[float, ...] | None, az_re
 _VELODYNE = dict(min_range=0.9, dropout=0.005, xyz_step=0.0, intensity_noise_std=0.025,
                  detect_width=0.55)
 
+# Hesai reports calibrated reflectivity (range-compensated, 0-255 with 255 for retro-reflectors)
+# with little additive noise and a small baseline (a negative offset): a detected return reads
+# 1-4 rather than 0, exact zeros are rare (the SUSTech sample: 1-2 %).
+_HESAI = dict(min_range=0.3, dropout=0.005, xyz_step=0.0, intensity_noise_std=0.004,
+              detect_width=0.55)
+
 PRESETS: dict[str, SensorModel] = {
     # Legacy presets: uniform beams, today's behaviour (the committed sample bags use *_lite).
     "vehicle32": SensorModel("vehicle32", 32, -25.0, 15.0, 0.2, 120.0),
@@ -174,9 +192,11 @@ PRESETS: dict[str, SensorModel] = {
     "tiny": SensorModel("tiny", 16, -20.0, 10.0, 1.0, 80.0),
     # Datasheet presets.
     "hdl64e": _table("hdl64e", _hdl64e(), None, 0.1728, 120.0, range_noise_std=0.008,
-                     range_noise_per_m=0.0004, range_res=0.002, range_10pct=50.0,
-                     intensity_levels=100, intensity_gain=1.6, intensity_offset=0.045,
-                     intensity_range_comp=25.0, mount_height=1.73, **_VELODYNE),
+                     range_noise_per_m=0.0004, range_res=0.002, range_10pct=80.0,
+                     intensity_levels=100, intensity_gain=2.2, intensity_offset=0.04,
+                     intensity_floor=0.03,
+                     intensity_range_comp=30.0, mount_height=1.73, beam_gain_spread=0.2,
+                     **_VELODYNE),
     "vlp32c": _table("vlp32c", _VLP32C_EL, _VLP32C_AZ, 0.2, 200.0, range_noise_std=0.01,
                      range_noise_per_m=0.0005, range_res=0.004, range_10pct=80.0,
                      intensity_levels=255, intensity_gain=1.4, intensity_offset=0.03,
@@ -197,12 +217,12 @@ PRESETS: dict[str, SensorModel] = {
                       dropout=0.005, xyz_step=0.0, intensity_noise_std=0.02),
     "pandar40": _table("pandar40", _P40_EL, _P40_AZ, 0.2, 200.0, range_noise_std=0.01,
                        range_noise_per_m=0.0004, range_res=0.004, range_10pct=140.0,
-                       intensity_levels=255, intensity_gain=0.35, intensity_offset=0.0,
-                       intensity_range_comp=20.0, **_VELODYNE),
+                       intensity_levels=255, intensity_gain=0.35, intensity_offset=-0.008,
+                       intensity_range_comp=200.0, **_HESAI),
     "pandar128": _table("pandar128", _pandar128(), None, 0.2, 200.0, range_noise_std=0.01,
                         range_noise_per_m=0.0004, range_res=0.004, range_10pct=200.0,
-                        intensity_levels=255, intensity_gain=0.35, intensity_offset=0.0,
-                        intensity_range_comp=20.0, mount_height=5.0, **_VELODYNE),
+                        intensity_levels=255, intensity_gain=0.35, intensity_offset=-0.008,
+                        intensity_range_comp=200.0, mount_height=5.0, **_HESAI),
 }
 PRESETS["hesai40"] = replace(PRESETS["pandar40"], name="hesai40", elevation_table=_H40_EL,
                              fov_down_deg=-16.0, fov_up_deg=7.0)
