@@ -403,8 +403,17 @@ def test_parts_cast_glass_passes_and_every_part_returns() -> None:
     assert set(np.bincount(sw.owner[on]).nonzero()[0].tolist()) == {0, 1}
     for m in (M.CAR_PAINT, M.TYRE, M.PLATE, M.LIGHT, M.CLOTHING):
         assert (mats == m).sum() > 10, m.name
-    # most rays meeting the windows pass (the seats behind them return more than the glass)
-    assert (mats == M.CLOTHING).sum() > (mats == M.GLASS).sum()
+    # rays meeting the windows pass or drop (per the material table): the same cabin painted
+    # returns more points from those boxes, and with glass the seats behind it are seen
+    glass = parts.mat == M.GLASS
+    painted = Scene(boxes=parts.boxes, box_refl=np.zeros(len(parts)),
+                    box_mat=np.where(glass, int(M.CAR_PAINT), parts.mat),
+                    box_refl_scale=parts.refl_scale, box_owner=parts.owner)
+    sw_p = cast(ALL_PRESETS["hdl64e"], _pose(0, 0, 0, 1.73), painted, np.random.default_rng(1))
+    n_glass = int(np.isin(sw.hit, np.flatnonzero(glass)).sum())
+    n_paint = int(np.isin(sw_p.hit, np.flatnonzero(glass)).sum())
+    assert n_glass < 0.9 * n_paint, (n_glass, n_paint)
+    assert (mats == M.CLOTHING).sum() > 10
     # hits carry the owner: every point of a car lies in its box
     for k in (0, 1):
         pm = sw.points[sw.owner == k].astype(np.float64) + [0, 0, 1.73, 0]
