@@ -44,9 +44,9 @@ def msa() -> torch.nn.Module:
 def test_registry_lists_valid_names_on_unknown():
     assert {"msa", "max"} <= set(available_fusions())
     with pytest.raises(ConfigError) as err:
-        build_fusion(FusionConfig(method="v2vnet"), 8)
+        build_fusion(FusionConfig(method="nosuchnet"), 8)
     msg = str(err.value)
-    assert "fusion.method" in msg and "v2vnet" in msg and "max" in msg and "msa" in msg
+    assert "fusion.method" in msg and "nosuchnet" in msg and "max" in msg and "msa" in msg
 
 
 def test_msa_head_split_when_dim_not_divisible():

@@ -220,9 +220,11 @@ def test_cli_rejects_bad_config_with_key(tmp_path, capsys):
     rc = train_main(["--config", str(bad), "--data", str(TRAIN_BAG), "--out", str(tmp_path / "o")])
     assert rc == 2 and "loss.kd_region" in capsys.readouterr().err
     rc = train_main(["--config", str(tiny_yaml(tmp_path)), "--data", str(TRAIN_BAG),
-                     "--out", str(tmp_path / "o"), "--set", "fusion.method=v2vnet"])
+                     "--out", str(tmp_path / "o"), "--set", "fusion.method=nosuchnet"])
     err = capsys.readouterr().err
-    assert rc == 2 and "fusion.method" in err and "valid: max, msa" in err
+    from v2x_ahd_ros.model.fusion import available_fusions
+    assert rc == 2 and "fusion.method" in err and "nosuchnet" in err
+    assert f"valid: {', '.join(available_fusions())}" in err
     rc = train_main(["--config", str(tiny_yaml(tmp_path)), "--data", str(tmp_path / "none"),
                      "--out", str(tmp_path / "o")])
     assert rc == 2 and "does not exist" in capsys.readouterr().err

@@ -97,8 +97,13 @@ def build_fusion(cfg: FusionConfig | Any, in_channels: int) -> FusionBase:
     return cls(in_channels, params)
 
 
+from . import att as _att  # noqa: E402,F401  (registers "att", OPV2V attentive fusion)
+from . import disconet as _disconet  # noqa: E402,F401  (registers "disconet")
 from . import max as _max  # noqa: E402,F401  (registers "max", alias "fcooper")
 from . import msa as _msa  # noqa: E402,F401  (registers "msa")
+from . import v2vnet as _v2vnet  # noqa: E402,F401  (registers "v2vnet")
+from . import v2xvit as _v2xvit  # noqa: E402,F401  (registers "v2xvit")
+from . import where2comm as _where2comm  # noqa: E402,F401  (registers "where2comm")
 
 __all__ = ["FusionBase", "FusionInput", "FusionOutput", "NoParams", "agent_slots",
            "available_fusions", "build_fusion", "fused_map", "fusion_aliases", "fusion_class",
