@@ -1,0 +1,124 @@
+"""``v2x-ahd-benchmark --quick`` end to end (real data generation, training, evaluation,
+latency, report), its resume, the evaluation conditions and the 8-hour schedule."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from v2x_ahd_ros.benchmark.cli import main as bench_main
+from v2x_ahd_ros.benchmark.cli import schedule
+from v2x_ahd_ros.benchmark.plan import METHODS, build_plan
+from v2x_ahd_ros.benchmark.runner import delayed_samples, with_pose_noise
+from v2x_ahd_ros.model.fusion import available_fusions
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "bags/sample_train_000"
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    t0 = time.process_time()
+    assert bench_main(["--quick", "--out", str(out)]) == 0
+    return out, time.process_time() - t0
+
+
+def test_quick_benchmark_writes_every_table(quick):
+    out, cpu_s = quick
+    res = json.loads((out / "results.json").read_text())
+    assert res["quick"] is True and res["iterations_per_run"] == 2
+    evals = {e["id"]: e for e in res["evals"]}
+    # Table 2: every method (Spare Pillar in quick mode) with AP in both sort modes.
+    for method in METHODS:
+        e = evals[method]
+        assert set(e["ap"]) == {"per_frame", "global_sort"}
+        assert all(0.0 <= v <= 1.0 for d in e["ap"].values() for v in d.values())
+        assert e["frames"] > 0 and e["test_time_params"] > 0
+        assert method in res["latency"] and res["latency"][method]["cpu_ms"] > 0
+    # Every registered fusion method is in the benchmark (max as F-Cooper, msa as V2X-AHD).
+    fusions = {json.loads((out / "runs" / t / "run.json").read_text())["id"]
+               for t in res["trains"]}
+    assert {"fcooper", "att", "v2vnet", "disconet", "v2xvit", "where2comm", "v2xahd"} <= fusions
+    assert len(available_fusions()) == 7
+    # Bytes: none shares nothing, where2comm's sparse messages are smaller than dense MSA's.
+    assert evals["none"]["bytes_per_message"] == 0
+    assert 0 < evals["where2comm"]["bytes_per_message"] < evals["v2xahd"]["bytes_per_message"]
+    # Table 3, Table 4, robustness.
+    assert {"temperature:1", "temperature:10"} <= set(evals)
+    assert [e["id"] for e in res["evals"] if "table4" in e["tables"]] == [
+        "ablation:baseline", "ablation:+spare_pillar", "ablation:+ahd", "ablation:+msa"]
+    assert evals["ablation:baseline"]["backbone"] == "point_pillar"
+    assert {"v2xvit@noise_0.2", "v2xvit@latency_100ms"} <= set(evals)
+    md = (out / "results.md").read_text()
+    assert "QUICK MODE" in md and "NOT the paper comparison" in md
+    for title in ("Table 2", "Table 3", "Table 4", "Robustness", "Fig. 6"):
+        assert f"## {title}" in md
+    assert "python -m v2x_ahd_ros.train.cli --config" in md and "v2x_ahd_ros.eval.cli" in md
+    png = (out / "fig6_params_ap.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert cpu_s < 120, f"quick benchmark took {cpu_s:.0f} CPU s"
+
+
+def test_quick_benchmark_resumes_without_retraining(quick):
+    out, _ = quick
+    before = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/last.pt")}
+    assert bench_main(["--quick", "--out", str(out), "--latency-samples", "1"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert all(t["skipped"] for t in res["trains"].values())
+    assert all(e.get("skipped") or e.get("same_as") for e in res["evals"])
+    assert before == {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/last.pt")}
+
+
+def test_pose_noise_moves_non_ego_poses_and_their_points():
+    from v2x_ahd_ros.config import GridSpec
+    from v2x_ahd_ros.data.view import iter_samples
+
+    s = next(iter_samples(SAMPLE, GridSpec(x_range=(-51.2, 51.2), y_range=(-25.6, 25.6),
+                                           voxel=(0.8, 0.8))))
+    assert len(s.agents) >= 2
+    same = with_pose_noise(s, np.random.default_rng(0), 0.0, 0.0)
+    assert same is s
+    noisy = with_pose_noise(s, np.random.default_rng(0), 0.2, 0.2)
+    assert np.array_equal(noisy.T_ego_agent[0], s.T_ego_agent[0])
+    shift = np.linalg.norm(noisy.T_ego_agent[1:, :2, 3] - s.T_ego_agent[1:, :2, 3], axis=1)
+    assert (shift > 0).all() and (shift < 1.5).all()
+    # The fused cloud is each agent's own cloud moved by its noisy pose (ego part unchanged).
+    n0, n1 = len(s.clouds[0]), len(s.clouds[1])
+    assert np.array_equal(noisy.fused[:n0], s.fused[:n0])
+    T = noisy.T_ego_agent[1]
+    own = s.clouds[1][:, :3].astype(np.float64)
+    moved = own @ T[:3, :3].T + T[:3, 3]
+    dz = s.fused[n0:n0 + n1, 2] - (s.clouds[1][:, :3].astype(np.float64)
+                                   @ s.T_ego_agent[1][:3, :3].T + s.T_ego_agent[1][:3, 3])[:, 2]
+    assert np.allclose(noisy.fused[n0:n0 + n1, :2], moved[:, :2], atol=1e-3)
+    assert np.allclose(noisy.fused[n0:n0 + n1, 2] - moved[:, 2], dz, atol=1e-3)
+    assert np.array_equal(noisy.gt_boxes, s.gt_boxes)
+
+
+def test_latency_uses_older_sweeps_of_the_other_agents():
+    from v2x_ahd_ros.config import load_config
+
+    cfg = load_config(ROOT / "config/compact.yaml")
+    (s0, d0), = [x for _, x in zip(range(1), delayed_samples([SAMPLE], cfg, 0, "first"),
+                                   strict=False)]
+    (s2, d2), = [x for _, x in zip(range(1), delayed_samples([SAMPLE], cfg, 2, "first"),
+                                   strict=False)]
+    assert np.allclose(d0, 0.0)
+    assert d2[0] == 0.0 and np.allclose(d2[1:], 0.2, atol=1e-3)     # 2 sweeps of 100 ms
+    assert s2.ego == s0.ego and s2.stamp_ns > s0.stamp_ns
+    assert not np.allclose(s2.T_ego_agent[1:], s0.T_ego_agent[1:])  # agents moved meanwhile
+
+
+def test_schedule_fits_eight_hours():
+    plan = build_plan()
+    assert len(plan.trains) == 24 and len({e.id for e in plan.evals}) == len(plan.evals)
+    measured = {t: {"cpu_s_per_iter": 1.0} for t in plan.trains}
+    iters, text = schedule(measured, 300, 8 * 3600, eval_s_per_frame=0.5, data_s=1800)
+    evals_s = len(plan.evals) * 300 * 0.5
+    assert iters == int((8 * 3600 - 1800 - evals_s) / 24)
+    assert f"{iters} iterations per run" in text
