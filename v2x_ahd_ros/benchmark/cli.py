@@ -45,6 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=None,
                    help="test samples per evaluation (default: quick 4, full 300)")
     p.add_argument("--latency-samples", type=int, default=None, help="default quick 2, full 20")
+    p.add_argument("--paper", action="store_true",
+                   help="paper geometry and widths (default when --device resolves to cuda)")
+    p.add_argument("--measured", type=Path, default=None,
+                   help="a measure.json whose 8-hour schedule goes into the report")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
     p.add_argument("--docs", type=Path, default=None, help="where results.md/json/png go")
@@ -136,7 +140,10 @@ def main(argv: list[str] | None = None) -> int:
         import torch
 
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    plan = build_plan(quick=args.quick)
+    paper = args.paper or (device == "cuda" and not args.quick)
+    plan = build_plan(quick=args.quick, paper=paper)
+    if args.measured and not sched_text:
+        _, sched_text = schedule(json.loads(args.measured.read_text()), 300, BUDGET_S)
     # --max-iters ends every run; the epoch count only has to be large enough.
     epochs = 1 if args.quick else 1000
     results = run_plan(plan, data, args.out, quick=args.quick, epochs=epochs, max_iters=iters,
@@ -146,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         "quick": args.quick, "machine": machine(), "data": data_info,
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "command": "v2x-ahd-benchmark " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "iterations_per_run": iters, "max_frames": max_frames,
+        "iterations_per_run": iters, "max_frames": max_frames, "paper_config": paper,
         "wall_s": round(time.perf_counter() - t0, 1), "schedule": sched_text})
     from .report import write_report
 

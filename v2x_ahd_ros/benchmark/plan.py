@@ -57,6 +57,28 @@ QUICK_FUSION: dict[str, dict[str, Any]] = {
 }
 
 
+# --paper (default on a GPU): the paper's geometry and widths (config/paper.yaml) on top of each
+# method's YAML; the backbone stays the method's, the fusion widths scale with the channels.
+PAPER_FUSION: dict[str, dict[str, Any]] = {
+    "msa": {"fusion.dim": 256, "fusion.heads": 3}, "v2xvit": {"fusion.dim": 256, "fusion.heads": 8},
+    "v2vnet": {"fusion.hidden": 256}, "disconet": {"fusion.hidden": 128},
+}
+
+
+def paper_set() -> dict[str, Any]:
+    """config/paper.yaml as dotted overrides (grid, pillars, encoders, compression, loss, train)."""
+    from ..config import load_config
+
+    d = load_config(CONFIG_DIR.parent / "paper.yaml").to_dict()
+    out: dict[str, Any] = {}
+    for sec in ("grid", "pillars", "student", "teacher", "compression", "train"):
+        for k, v in d[sec].items():
+            if k != "backbone":
+                out[f"{sec}.{k}"] = v
+    out["loss.kd_temperature"] = d["loss"]["kd_temperature"]
+    return out
+
+
 @dataclass(frozen=True)
 class TrainRun:
     id: str                                   # folder name under OUT/runs
@@ -87,7 +109,7 @@ def _fusion_method(config: str) -> str:
     return load_config(config).fusion.method
 
 
-def build_plan(quick: bool = False) -> Plan:
+def build_plan(quick: bool = False, paper: bool = False) -> Plan:
     trains: dict[str, TrainRun] = {}
     evals: list[EvalRun] = []
 
@@ -97,6 +119,8 @@ def build_plan(quick: bool = False) -> Plan:
             over = dict(extra or {})
             if quick:
                 over = {**QUICK_SET, **QUICK_FUSION.get(_fusion_method(path), {}), **over}
+            elif paper:
+                over = {**paper_set(), **PAPER_FUSION.get(_fusion_method(path), {}), **over}
             trains[run_id] = TrainRun(run_id, path, over)
         return run_id
 

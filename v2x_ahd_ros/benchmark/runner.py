@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import platform
+import shlex
 import subprocess
 import sys
 import time
@@ -95,7 +96,7 @@ def train_argv(run: TrainRun, data: Path, out: Path, epochs: int, max_iters: int
     if max_iters:
         argv += ["--max-iters", str(max_iters)]
     for k, v in run.overrides.items():
-        argv += ["--set", f"{k}={json.dumps(v)}"]
+        argv += ["--set", f"{k}={json.dumps(v, separators=(',', ':'))}"]
     return argv
 
 
@@ -117,7 +118,7 @@ def run_training(run: TrainRun, data: Path, out_root: Path, epochs: int,
         raise RuntimeError(f"training run {run.id} failed (rc {rc}): v2x-ahd-train "
                            + " ".join(argv))
     summary = json.loads((out / "summary.json").read_text())
-    info = {"id": run.id, "command": "python -m v2x_ahd_ros.train.cli " + " ".join(argv),
+    info = {"id": run.id, "command": "python -m v2x_ahd_ros.train.cli " + shlex.join(argv),
             "wall_s": round(time.perf_counter() - t0, 2),
             "cpu_s": round(time.process_time() - c0, 2),
             "iterations": summary["iterations"], "epochs_done": summary["epochs_done"],
