@@ -119,6 +119,8 @@ def test_schedule_fits_eight_hours():
     assert len(plan.trains) == 24 and len({e.id for e in plan.evals}) == len(plan.evals)
     measured = {t: {"cpu_s_per_iter": 1.0} for t in plan.trains}
     iters, text = schedule(measured, 300, 8 * 3600, eval_s_per_frame=0.5, data_s=1800)
-    evals_s = len(plan.evals) * 300 * 0.5
+    n_evals = len({(e.train, e.strategy, e.condition[0]) for e in plan.evals})
+    assert n_evals < len(plan.evals)          # shared checkpoints are evaluated once
+    evals_s = n_evals * 300 * 0.5
     assert iters == int((8 * 3600 - 1800 - evals_s) / 24)
     assert f"{iters} iterations per run" in text

@@ -77,8 +77,12 @@ def measure(args: argparse.Namespace, data: Path) -> dict[str, dict[str, float]]
 
 
 def schedule(measured: dict[str, dict[str, float]], n_eval_frames: int, budget_s: float,
-             eval_s_per_frame: float = 0.6, data_s: float = 1800.0) -> tuple[int, str]:
-    """Iterations per run so that all runs + evaluations fit ``budget_s`` of CPU."""
+             eval_s_per_frame: float = 0.4, data_s: float = 1500.0) -> tuple[int, str]:
+    """Iterations per run so that all runs + evaluations fit ``budget_s`` of CPU.
+
+    Defaults measured on this machine (2 cores, shared): evaluation 0.28-0.38 CPU s per test
+    sample for the compact intermediate methods (bag reading + model + message encoding), data
+    generation ~1 s per frame (16 scenarios x 80 frames ~ 25 min)."""
     plan = build_plan()
 
     def cost(tid: str) -> float:
@@ -88,10 +92,11 @@ def schedule(measured: dict[str, dict[str, float]], n_eval_frames: int, budget_s
             v["cpu_s_per_iter"] for v in measured.values()))
 
     per_iter = sum(cost(t) for t in plan.trains)
-    eval_s = len(plan.evals) * n_eval_frames * eval_s_per_frame
+    n_evals = len({(e.train, e.strategy, e.condition[0]) for e in plan.evals})   # deduplicated
+    eval_s = n_evals * n_eval_frames * eval_s_per_frame
     train_s = budget_s - eval_s - data_s
     iters = max(0, int(train_s / per_iter))
-    lines = [f"- {len(plan.trains)} training runs, {len(plan.evals)} evaluations "
+    lines = [f"- {len(plan.trains)} training runs, {n_evals} evaluations "
              f"of {n_eval_frames} test samples each.",
              f"- Sum of CPU s/iteration over the runs (measured, `--measure`): {per_iter:.1f} s.",
              f"- Budget {budget_s / 3600:.1f} h = data generation ~{data_s / 60:.0f} min + "
@@ -108,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     args.out.mkdir(parents=True, exist_ok=True)
     data = args.data or args.out / "data"
-    max_frames = args.max_frames or (3 if args.quick else 300)
+    max_frames = args.max_frames or (3 if args.quick else 150)
     if args.schedule:
         path = args.out / "measure.json"
         if not path.exists():
@@ -143,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     paper = args.paper or (device == "cuda" and not args.quick)
     plan = build_plan(quick=args.quick, paper=paper)
     if args.measured and not sched_text:
-        _, sched_text = schedule(json.loads(args.measured.read_text()), 300, BUDGET_S)
+        _, sched_text = schedule(json.loads(args.measured.read_text()), 150, BUDGET_S)
     # --max-iters ends every run; the epoch count only has to be large enough.
     epochs = 1 if args.quick else 1000
     results = run_plan(plan, data, args.out, quick=args.quick, epochs=epochs, max_iters=iters,
@@ -154,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "command": "v2x-ahd-benchmark " + " ".join(argv if argv is not None else sys.argv[1:]),
         "iterations_per_run": iters, "max_frames": max_frames, "paper_config": paper,
-        "wall_s": round(time.perf_counter() - t0, 1), "schedule": sched_text})
+        "wall_s": round(time.perf_counter() - t0, 1), "schedule": sched_text,
+        "measured": json.loads(args.measured.read_text()) if args.measured else None})
     from .report import write_report
 
     docs = args.docs or (args.out if args.quick else ROOT / "docs")

@@ -151,5 +151,10 @@ def write_report(results: dict[str, Any], md_path: Path, json_path: Path,
         if e["condition"] == "clean":
             body.append(f"- {e['id']}: `{e['eval_command']}`")
     if results.get("schedule"):
-        body += ["", "## Budget", "", results["schedule"]]
+        body += ["", "## Budget (full CPU benchmark: 8 hours of this machine)", "",
+                 "Training cost per configuration measured with `v2x-ahd-benchmark --measure 8` "
+                 "(compact config, real benchmark scenes, batch 2, one thread, process CPU "
+                 "seconds per iteration including start-up; every run trains the student and the "
+                 "jointly trained teacher). The schedule gives every run the same number of "
+                 "iterations:", "", results["schedule"]]
     md_path.write_text("\n".join(head + body) + "\n")
