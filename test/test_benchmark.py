@@ -124,3 +124,24 @@ def test_schedule_fits_eight_hours():
     evals_s = n_evals * 300 * 0.5
     assert iters == int((8 * 3600 - 1800 - evals_s) / 24)
     assert f"{iters} iterations per run" in text
+
+
+def test_eval_cli_reproduces_a_row(quick, tmp_path, capsys):
+    """The recorded ``v2x-ahd-eval`` command of a Table 2 row gives that row's numbers."""
+    import shlex
+
+    from v2x_ahd_ros.eval.cli import main as eval_main
+
+    out, _ = quick
+    res = json.loads((out / "results.json").read_text())
+    for row in ("v2xvit", "late"):
+        e = next(x for x in res["evals"] if x["id"] == row)
+        argv = shlex.split(e["eval_command"].split("v2x_ahd_ros.eval.cli", 1)[1])
+        assert eval_main(argv + ["--out-json", str(tmp_path / f"{row}.json")]) == 0
+        got = json.loads((tmp_path / f"{row}.json").read_text())
+        assert got["counts"]["frames"] == e["frames"] and got["counts"]["gt"] == e["gt"] > 0
+        assert got["counts"]["predictions"] == e["predictions"]
+        for sort in ("per_frame", "global_sort"):
+            for thr in ("0.5", "0.7"):
+                assert abs(got["ap"][sort][thr] - e["ap"][sort][thr]) < 1e-4, (row, sort, thr)
+    capsys.readouterr()

@@ -314,8 +314,8 @@ def run_eval(ev: EvalRun, ckpt: Path, data: Path, out_root: Path, max_frames: in
            "checkpoint": str(ckpt), "model_id": info["model_id"],
            "ap": {sort: {str(t): round(report.ap(t, sort), 4) for t in (0.5, 0.7)}
                   for sort in ("per_frame", "global_sort")},
-           "frames": report.n_frames, "gt": report.n_gt, "mean_agents": float(np.mean(n_agents))
-           if n_agents else 0.0,
+           "frames": report.n_frames, "gt": report.n_gt, "predictions": report.n_pred,
+           "mean_agents": float(np.mean(n_agents)) if n_agents else 0.0,
            "bytes_per_message": round(float(np.mean(nbytes)), 1) if nbytes else None,
            "test_time_params": test_time_params(model, ev.strategy),
            "eval_command": (f"python -m v2x_ahd_ros.eval.cli --checkpoint {ckpt} --bags "
