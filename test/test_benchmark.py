@@ -145,3 +145,15 @@ def test_eval_cli_reproduces_a_row(quick, tmp_path, capsys):
             for thr in ("0.5", "0.7"):
                 assert abs(got["ap"][sort][thr] - e["ap"][sort][thr]) < 1e-4, (row, sort, thr)
     capsys.readouterr()
+
+
+def test_recipe_passes_through_to_the_simulator(tmp_path, capsys):
+    from v2x_ahd_ros.benchmark.runner import sim_command
+
+    cmd = sim_command(tmp_path, False, "v2", None, None)
+    assert cmd[-2:] == ["--recipe", "v2"] and "benchmark" in cmd
+    assert "--recipe" not in sim_command(tmp_path, True, None, None, None)
+    # A generator that does not know the recipe: a clear error, exit status 2.
+    rc = bench_main(["--quick", "--out", str(tmp_path / "o"), "--recipe", "no_such_recipe"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "v2x-ahd-benchmark" in err and "recipe" in err

@@ -15,8 +15,10 @@ the simulated latency as it would live. Conditions (the peers' robustness protoc
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
+import os
 import platform
 import shlex
 import subprocess
@@ -41,11 +43,11 @@ def machine() -> dict[str, Any]:
     import torch
 
     info = {"platform": platform.platform(), "python": platform.python_version(),
-            "torch": torch.__version__, "cpu_count": __import__("os").cpu_count(),
+            "torch": torch.__version__, "cpu_count": os.cpu_count(),
             "processor": platform.processor() or platform.machine(),
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
     try:
-        info["loadavg_1min"] = round(__import__("os").getloadavg()[0], 2)
+        info["loadavg_1min"] = round(os.getloadavg()[0], 2)
     except OSError:
         pass
     return info
@@ -265,8 +267,6 @@ CACHE_MAX_FRAMES = 50     # small evaluations (--quick) keep their samples in me
 
 def eval_samples(bags: Sequence[Path], cfg: Any, cond: tuple[str, float, float, int],
                  egos: str, max_frames: int | None) -> list[tuple[Any, np.ndarray]] | Any:
-    import itertools
-
     key = (tuple(map(str, bags)), cfg.grid, cfg.data.comm_range, cfg.data.max_agents, cond,
            egos, max_frames)
     if key in _SAMPLE_CACHE:
@@ -348,7 +348,7 @@ def measure_latency(items: Sequence[tuple[str, Path, str]], data: Path, n_sample
         models[name] = (m.eval(), cfg, strategy)
     cfg0 = next(iter(models.values()))[1]
     bags = sorted(p for p in (data / "test").glob("*") if (p / "metadata.yaml").exists())
-    samples = list(itertools_islice(iter_samples([str(b) for b in bags], cfg0.grid,
+    samples = list(itertools.islice(iter_samples([str(b) for b in bags], cfg0.grid,
                                                  cfg0.data.comm_range, "first",
                                                  cfg0.data.max_agents), n_samples))
     wall: dict[str, list[float]] = {n: [] for n in models}
@@ -365,12 +365,6 @@ def measure_latency(items: Sequence[tuple[str, Path, str]], data: Path, n_sample
     return {n: {"wall_ms": round(float(np.median(wall[n])), 2),
                 "cpu_ms": round(float(np.median(cpu[n])), 2), "samples": len(samples)}
             for n in models}
-
-
-def itertools_islice(it: Any, n: int) -> Iterator[Any]:
-    import itertools
-
-    return itertools.islice(it, n)
 
 
 def run_plan(plan: Plan, data: Path, out: Path, *, quick: bool, epochs: int,
