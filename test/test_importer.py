@@ -24,7 +24,10 @@ from v2x_ahd_ros.importer.opv2v import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-REAL = REPO.parent / "shared" / "data" / "opv2v_pcd_sample"
+# ../shared/data beside the checkout (CI), or beside the worktrees' parent (helpers' worktrees).
+DATA = next((p for p in (REPO.parent / "shared" / "data", REPO.parents[1] / "shared" / "data")
+             if p.is_dir()), REPO.parent / "shared" / "data")
+REAL = DATA / "opv2v_pcd_sample"
 SCEN = "2021_08_20_21_10_24"
 
 

@@ -33,6 +33,7 @@ import yaml
 
 from v2x_ahd_ros.bag.layout import AGENT_INFRASTRUCTURE, AGENT_VEHICLE, AgentInfo
 from v2x_ahd_ros.geometry import rpy_to_rot, wrap_angle
+from v2x_ahd_ros.importer.pcd import PcdError, read_pcd  # re-exported: older imports
 
 __all__ = ["ImportStats", "PcdError", "carla_pose_to_matrix", "import_root", "import_scenario",
            "load_yaml", "main", "read_pcd", "vehicles_to_boxes"]
@@ -40,10 +41,6 @@ __all__ = ["ImportStats", "PcdError", "carla_pose_to_matrix", "import_root", "im
 log = logging.getLogger("v2x_ahd_ros.importer.opv2v")
 
 FLIP = np.diag([1.0, -1.0, 1.0, 1.0])
-
-
-class PcdError(ValueError):
-    """A .pcd file cannot be read; the message names the file and the problem."""
 
 
 @dataclass
@@ -87,108 +84,6 @@ def load_yaml(path: Path) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise ValueError(f"{path}: yaml is not a mapping")
     return data
-
-
-# -- PCD -------------------------------------------------------------------------------------
-_PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("U", 1): "<u1", ("U", 2): "<u2",
-              ("U", 4): "<u4", ("I", 1): "<i1", ("I", 2): "<i2", ("I", 4): "<i4"}
-
-
-def _first(arr: np.ndarray, name: str) -> np.ndarray:
-    """A field's values; for COUNT > 1 its first element (as for PointCloud2 fields)."""
-    col = arr[name]
-    return col[:, 0] if col.ndim > 1 else col
-
-
-def read_pcd(path: Path) -> np.ndarray:
-    """Read an ASCII or binary .pcd with x y z and intensity (packed in ``rgb`` or a field).
-
-    Returns (N, 4) float32 x, y, z, intensity in [0, 1], in the file's (CARLA) frame; points
-    with non-finite coordinates are dropped.
-    """
-    try:
-        raw = Path(path).read_bytes()
-    except OSError as e:
-        raise PcdError(f"{path}: cannot read: {e}") from e
-    header: dict[str, list[str]] = {}
-    pos = 0
-    while True:
-        end = raw.find(b"\n", pos)
-        if end < 0:
-            raise PcdError(f"{path}: header has no DATA line")
-        line = raw[pos:end].decode("ascii", errors="replace").strip()
-        pos = end + 1
-        if not line or line.startswith("#"):
-            continue
-        key, *vals = line.split()
-        header[key.upper()] = vals
-        if key.upper() == "DATA":
-            break
-    names = header.get("FIELDS", [])
-    missing = [k for k in ("x", "y", "z") if k not in names]
-    if missing:
-        raise PcdError(f"{path}: no field(s) {missing} (fields: {names})")
-    try:
-        sizes = [int(v) for v in header["SIZE"]]
-        types = header["TYPE"]
-        counts = [int(v) for v in header.get("COUNT", ["1"] * len(names))]
-        n = int(header["POINTS"][0]) if "POINTS" in header else int(header["WIDTH"][0]) * int(
-            header.get("HEIGHT", ["1"])[0])
-        kind = header["DATA"][0].lower()
-    except KeyError as e:
-        raise PcdError(f"{path}: malformed header (no {e.args[0]} line)") from e
-    except (ValueError, IndexError) as e:
-        raise PcdError(f"{path}: malformed header ({e})") from e
-    if not (len(names) == len(sizes) == len(types) == len(counts)):
-        raise PcdError(f"{path}: FIELDS/SIZE/TYPE/COUNT lengths differ")
-    if n < 0 or min(counts, default=1) < 1:
-        raise PcdError(f"{path}: malformed header (POINTS {n}, COUNT {counts})")
-    try:
-        dt = np.dtype([(nm, _PCD_TYPES[(t.upper(), s)], (c,)) if c > 1 else
-                       (nm, _PCD_TYPES[(t.upper(), s)])
-                       for nm, s, t, c in zip(names, sizes, types, counts, strict=False)])
-    except KeyError as e:
-        raise PcdError(f"{path}: unsupported field type/size {e}") from e
-    if kind == "ascii":
-        try:
-            vals = np.array(raw[pos:].split(), dtype=np.float64)
-        except ValueError as e:
-            raise PcdError(f"{path}: non-numeric ASCII data ({e})") from e
-        width = sum(counts)
-        if vals.size < n * width:
-            raise PcdError(f"{path}: {vals.size // max(width, 1)} points of data, header says {n}")
-        vals = vals[: n * width].reshape(n, width)
-        arr = np.empty(n, dtype=dt)
-        col = 0
-        for nm, c in zip(names, counts, strict=False):
-            tgt = arr[nm]
-            if np.issubdtype(tgt.dtype, np.floating) or c > 1:
-                arr[nm] = vals[:, col] if c == 1 else vals[:, col:col + c]
-            else:
-                arr[nm] = vals[:, col].astype(tgt.dtype)
-            col += c
-        # A float rgb's parsed decimal, cast to float32 above, carries the packed colour bits.
-    elif kind == "binary":
-        need = n * dt.itemsize
-        if len(raw) - pos < need:
-            raise PcdError(f"{path}: truncated binary data ({len(raw) - pos} of {need} bytes)")
-        arr = np.frombuffer(raw, dtype=dt, count=n, offset=pos)
-    else:
-        raise PcdError(f"{path}: DATA {kind} not supported (ascii or binary)")
-    out = np.empty((n, 4), dtype=np.float32)
-    out[:, 0], out[:, 1], out[:, 2] = (_first(arr, c) for c in "xyz")
-    if "intensity" in names:
-        i = _first(arr, "intensity").astype(np.float32)
-        out[:, 3] = i / 255.0 if i.size and np.nanmax(i) > 1.0 else i
-    elif "rgb" in names:
-        rgb = _first(arr, "rgb")
-        bits = np.ascontiguousarray(rgb).view(np.uint32) if rgb.dtype.kind == "f" \
-            else rgb.astype(np.uint32)
-        out[:, 3] = ((bits >> 16) & 0xFF).astype(np.float32) / 255.0
-    else:
-        out[:, 3] = 0.0
-    ok = np.isfinite(out[:, :3]).all(axis=1)
-    return out[ok]
 
 
 # -- coordinates -----------------------------------------------------------------------------
