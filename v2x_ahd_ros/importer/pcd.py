@@ -282,13 +282,20 @@ def _read_compressed(path: Path, raw: bytes, pos: int, fields: list[_Field], n: 
     return out
 
 
-def read_pcd_fields(path: Path) -> PcdCloud:
-    """Read every named field of an ascii, binary or binary_compressed .pcd (see module doc)."""
+def read_pcd_fields(path: Path, require: tuple[str, ...] = ()) -> PcdCloud:
+    """Read every named field of an ascii, binary or binary_compressed .pcd (see module doc).
+
+    ``require``: field names that must be present (checked before the rest of the header).
+    """
     try:
         raw = Path(path).read_bytes()
     except OSError as e:
         raise PcdError(f"{path}: cannot read: {e}") from e
     header, pos = _parse_header(path, raw)
+    names = header.get("FIELDS", [])
+    missing = [k for k in require if k not in names]
+    if missing:
+        raise PcdError(f"{path}: no field(s) {missing} (fields: {names})")
     fields, n, kind = _fields_of(path, header)
     if kind == "ascii":
         return PcdCloud(_read_ascii(path, raw, pos, fields, n), kind, "header")
@@ -347,11 +354,8 @@ def read_pcd(path: Path) -> np.ndarray:
     Returns (N, 4) float32 x, y, z, intensity in [0, 1] (0-255 intensities are scaled), in the
     file's own frame; points with non-finite coordinates are dropped.
     """
-    cloud = read_pcd_fields(path)
+    cloud = read_pcd_fields(path, require=("x", "y", "z"))
     f = cloud.fields
-    missing = [k for k in ("x", "y", "z") if k not in f]
-    if missing:
-        raise PcdError(f"{path}: no field(s) {missing} (fields: {list(f)})")
     n = len(cloud)
     out = np.empty((n, 4), dtype=np.float32)
     out[:, 0], out[:, 1], out[:, 2] = (_first(f[c]) for c in "xyz")
