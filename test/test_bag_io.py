@@ -148,6 +148,27 @@ def test_quantized_sweeps_are_smaller_and_within_half_a_step(tmp_path: Path) -> 
         ScenarioWriter(tmp_path / "bad", AGENTS, quantize_m=0.0)
 
 
+def test_record_stream_and_scene_assembler_are_usable_apart(small_bag) -> None:
+    from v2x_ahd_ros.bag.records import McapRecordStream
+    from v2x_ahd_ros.bag.scenes import SceneAssembler
+
+    path, frames = small_bag
+    stream = McapRecordStream(path)
+    topics = [m.topic for m in stream.messages()]
+    # /agents once, then per frame 3 x (cloud, pose, tf) + GT
+    assert topics.count("/agents") == 1 and topics.count(GT_TOPIC) == 4
+    assert topics.count(points_topic("rsu_0")) == 4 and topics.count("/tf") == 12
+    lo, hi = frames[1][0], frames[2][0]
+    seen = {m.log_time_ns for m in stream.seek({GT_TOPIC}, (lo, hi))}
+    assert seen == {lo, hi}
+    got = list(SceneAssembler(McapRecordStream(path)).frames())
+    ref = list(BagReader(path).frames())
+    assert [f.stamp_ns for f in got] == [f.stamp_ns for f in ref] == [f[0] for f in frames]
+    for a, b in zip(got, ref, strict=True):
+        for k in a.clouds:
+            np.testing.assert_array_equal(a.clouds[k], b.clouds[k])
+
+
 def test_frame_at_and_scan_match_streaming(small_bag) -> None:
     path, frames = small_bag
     r = BagReader(path)
@@ -216,7 +237,7 @@ def test_fill_detection_array_on_default_constructible_messages() -> None:
     """rclpy-style messages (default-constructed, attributes set afterwards), duck-typed."""
     from dataclasses import dataclass, field
 
-    from v2x_ahd_ros.bag.detections import detections_to_boxes, fill_detection_array
+    from v2x_ahd_ros.convert.detections import detections_to_boxes, fill_detection_array
 
     @dataclass
     class V:

@@ -7,6 +7,8 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
+from v2x_ahd_ros.convert.stamps import ns_to_stamp, stamp_to_ns
+
 __all__ = [
     "AGENTS_TOPIC",
     "AGENTS_TYPE",
@@ -118,17 +120,8 @@ class AgentInfo:
                    points_topic=str(g("points_topic", "")), pose_topic=str(g("pose_topic", "")))
 
 
-def stamp_to_ns(stamp: Any) -> int:
-    """builtin_interfaces/Time-like (``sec``, ``nanosec``; object or dict) -> int ns."""
-    if isinstance(stamp, dict):
-        return int(stamp["sec"]) * 1_000_000_000 + int(stamp["nanosec"])
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
-def ns_to_sec_nanosec(stamp_ns: int) -> tuple[int, int]:
-    """int ns -> (sec, nanosec) with 0 <= nanosec < 1e9."""
-    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-    return int(sec), int(nsec)
+# Stamps: the one helper lives in convert/stamps.py (kept importable from here).
+ns_to_sec_nanosec = ns_to_stamp
 
 
 def get_typestore() -> Any:

@@ -17,7 +17,6 @@ from typing import Any
 
 import numpy as np
 
-from v2x_ahd_ros.bag.detections import boxes_to_rosbags_msg
 from v2x_ahd_ros.bag.layout import (
     AGENTS_TOPIC,
     AGENTS_TYPE,
@@ -33,8 +32,9 @@ from v2x_ahd_ros.bag.layout import (
     get_typestore,
     ns_to_sec_nanosec,
 )
-from v2x_ahd_ros.geometry import se3_to_tq
-from v2x_ahd_ros.pointcloud import xyzi_to_cloud_fields
+from v2x_ahd_ros.convert.detections import boxes_to_rosbags_msg
+from v2x_ahd_ros.convert.pointcloud import CloudClasses, cloud_msg
+from v2x_ahd_ros.convert.poses import TfEdge, pose_stamped_rosbags, tf_message_rosbags
 
 __all__ = ["BagWriteError", "ScenarioWriter"]
 
@@ -198,34 +198,17 @@ class ScenarioWriter:
         if pts.ndim != 2 or pts.shape[1] < 4:
             raise ValueError(f"{self.path}: {a.points_topic} @ {stamp_ns}: points must be (N, 4) "
                              f"x, y, z, intensity, got shape {pts.shape}")
-        t = self.typestore.types
         if self.quant_step is not None:
             points = np.array(points, dtype=np.float32, copy=True)
             points[:, :3] = np.round(points[:, :3] / self.quant_step) * self.quant_step
-        cf = xyzi_to_cloud_fields(points)
-        PF = t["sensor_msgs/msg/PointField"]
-        cloud = t[CLOUD_TYPE](
-            header=self._header(stamp_ns, a.frame_id), height=cf.height, width=cf.width,
-            fields=[PF(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
-                    for f in cf.fields],
-            is_bigendian=cf.is_bigendian, point_step=cf.point_step, row_step=cf.row_step,
-            data=np.frombuffer(cf.data, dtype=np.uint8), is_dense=cf.is_dense)
+        cloud = cloud_msg(CloudClasses.from_typestore(self.typestore), points, stamp_ns,
+                          a.frame_id)
         self._put(a.points_topic, CLOUD_TYPE, stamp_ns, cloud)
-        tr, q = se3_to_tq(T)
-        P, Pt, Q = (t["geometry_msgs/msg/Pose"], t["geometry_msgs/msg/Point"],
-                    t["geometry_msgs/msg/Quaternion"])
-        pose = P(position=Pt(x=tr[0], y=tr[1], z=tr[2]),
-                 orientation=Q(x=q[0], y=q[1], z=q[2], w=q[3]))
         self._put(a.pose_topic, POSE_TYPE, stamp_ns,
-                  t[POSE_TYPE](header=self._header(stamp_ns, MAP_FRAME), pose=pose))
+                  pose_stamped_rosbags(self.typestore, T, stamp_ns, MAP_FRAME))
         if self.write_tf:
-            V = t["geometry_msgs/msg/Vector3"]
-            tf = t["geometry_msgs/msg/TransformStamped"](
-                header=self._header(stamp_ns, MAP_FRAME), child_frame_id=a.frame_id,
-                transform=t["geometry_msgs/msg/Transform"](
-                    translation=V(x=tr[0], y=tr[1], z=tr[2]),
-                    rotation=Q(x=q[0], y=q[1], z=q[2], w=q[3])))
-            self._put(TF_TOPIC, TF_TYPE, stamp_ns, t[TF_TYPE](transforms=[tf]))
+            self._put(TF_TOPIC, TF_TYPE, stamp_ns, tf_message_rosbags(
+                self.typestore, [TfEdge(MAP_FRAME, a.frame_id, stamp_ns, T)]))
 
     def write_ground_truth(self, stamp_ns: int, boxes: np.ndarray, ids: Sequence[Any],
                            classes: Sequence[str]) -> None:

@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+# The dicts -> MarkerArray converter lives in convert/markers.py (re-exported here).
+from v2x_ahd_ros.convert.markers import build_marker_array
 from v2x_ahd_ros.geometry import boxes_to_corners
 
 __all__ = ["BOX_EDGES", "build_marker_array", "marker_dicts"]
@@ -51,28 +53,3 @@ def marker_dicts(boxes: np.ndarray, scores: np.ndarray, *, frame_id: str, stamp_
                     "position": (float(boxes[k, 0]), float(boxes[k, 1]), float(tops[k])),
                     "scale": (0.0, 0.0, text_height), "color": (1.0, 1.0, 1.0, 1.0)})
     return out
-
-
-def build_marker_array(dicts: list[dict[str, Any]], marker_array_cls: Any, marker_cls: Any,
-                       point_cls: Any) -> Any:
-    """Marker descriptions -> ``visualization_msgs/MarkerArray`` (classes passed by the node)."""
-    arr = marker_array_cls()
-    for d in dicts:
-        m = marker_cls()
-        m.header.frame_id = d["frame_id"]
-        m.header.stamp.sec, m.header.stamp.nanosec = divmod(d["stamp_ns"], 1_000_000_000)
-        m.ns, m.id, m.type, m.action = d["ns"], int(d["id"]), int(d["type"]), int(d["action"])
-        m.pose.position.x, m.pose.position.y, m.pose.position.z = map(float, d["position"])
-        m.pose.orientation.w = 1.0
-        m.scale.x, m.scale.y, m.scale.z = map(float, d["scale"])
-        m.color.r, m.color.g, m.color.b, m.color.a = map(float, d["color"])
-        # Rounded in integer ns: int(0.3 * 1e9) would give 299999999.
-        m.lifetime.sec, m.lifetime.nanosec = divmod(int(round(d["lifetime_s"] * 1e9)),
-                                                    1_000_000_000)
-        m.text = d["text"]
-        # rclpy needs one Point object per vertex (K * 28 of them); tolist() converts the whole
-        # array to Python floats in C instead of one numpy scalar cast per coordinate.
-        m.points = [point_cls(x=x, y=y, z=z)
-                    for x, y, z in np.asarray(d["points"], dtype=np.float64).tolist()]
-        arr.markers.append(m)
-    return arr
