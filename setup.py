@@ -33,6 +33,8 @@ setup(
         "console_scripts": [
             "v2x-ahd-sim = v2x_ahd_ros.sim.cli:main",
             "v2x-ahd-import-opv2v = v2x_ahd_ros.importer.opv2v:main",
+            "v2x-ahd-import-bag = v2x_ahd_ros.importer.user_bag:main",
+            "v2x-ahd-import-dair = v2x_ahd_ros.importer.dair:main",
             "v2x-ahd-train = v2x_ahd_ros.train.cli:main",
             "v2x-ahd-params = v2x_ahd_ros.model.params:main",
             "v2x-ahd-eval = v2x_ahd_ros.eval.cli:main",

@@ -36,7 +36,7 @@ from v2x_ahd_ros.geometry import rpy_to_rot, wrap_angle
 from v2x_ahd_ros.importer.pcd import PcdError, read_pcd  # re-exported: older imports
 
 __all__ = ["ImportStats", "PcdError", "carla_pose_to_matrix", "import_root", "import_scenario",
-           "load_yaml", "main", "read_pcd", "vehicles_to_boxes"]
+           "load_yaml", "main", "read_pcd", "sensor_height_from_ground", "vehicles_to_boxes"]
 
 log = logging.getLogger("v2x_ahd_ros.importer.opv2v")
 
@@ -158,7 +158,7 @@ def _start_ns(scenario: Path) -> int:
     return 1_600_000_000 * 1_000_000_000
 
 
-def _ground_height(points: np.ndarray, fallback: float) -> float:
+def sensor_height_from_ground(points: np.ndarray, fallback: float) -> float:
     """Sensor height from the ground ring: the densest 10 cm z bin below the sensor."""
     r = np.hypot(points[:, 0], points[:, 1])
     z = points[(r > 3.0) & (r < 40.0) & (points[:, 2] < -0.5), 2]
@@ -244,7 +244,7 @@ def import_scenario(scenario: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
             got = load(aid, pcd, ypath)
             cache[(f, aid)] = got
             if got is not None:
-                heights[aid] = _ground_height(got[0], 5.0 if aid < 0 else 1.8)
+                heights[aid] = sensor_height_from_ground(got[0], 5.0 if aid < 0 else 1.8)
         if len(heights) == len(agents):
             break
     infos = [AgentInfo(name=_agent_name(a), agent_type=AGENT_INFRASTRUCTURE if a < 0
