@@ -287,3 +287,62 @@ def test_pcd_bad_point_count_is_a_named_error(tmp_path: Path) -> None:
     p.write_text("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nPOINTS -3\nDATA binary\n")
     with pytest.raises(PcdError, match="neg.pcd: malformed header"):
         read_pcd(p)
+
+
+def _in_lidar_frame(obj: dict, pose: list[float], **extra: object) -> dict:
+    """A world (CARLA) object expressed in an agent's LiDAR frame, as V2V4Real stores it
+    (yaw-only poses, so the relative rotator is a yaw difference)."""
+    loc = _carla_world_to_sensor(pose, np.array([obj["location"]]))[0]
+    ang = [0.0, obj["angle"][1] - pose[4], 0.0]
+    return {**obj, "location": loc.tolist(), "angle": ang, **extra}
+
+
+def test_v2v4real_objects_in_each_lidar_frame_join_by_ass_id(tmp_path: Path) -> None:
+    sc = tmp_path / "v2v4real" / "testoutput_CAV_data_2022-03-15-09-54-40_0"
+    poses = {0: [10.0, 5.0, 1.9, 0.0, 30.0, 0.0], 1: [40.0, -8.0, 2.1, 0.0, -120.0, 0.0]}
+    car_world = np.array(CAR["location"]) + _ue_rot(0, 45, 0) @ np.array(CAR["center"])
+    for aid, pose in poses.items():
+        d = sc / str(aid)
+        d.mkdir(parents=True)
+        p = _carla_world_to_sensor(pose, np.vstack([car_world[None], _ground_ring(pose)]))
+        _write_pcd(d / "000000.pcd", p, np.full(len(p), 0.7), binary=True)
+        veh = {11 + aid: _in_lidar_frame(CAR, pose, ass_id=5, obj_type="Car")}
+        if aid == 0:
+            veh[3] = _in_lidar_frame(TRUCK, pose, ass_id=-1, obj_type="Truck")
+        else:
+            veh[8] = _in_lidar_frame({**CAR, "extent": [0.3, 0.3, 0.9]}, pose, ass_id=-1,
+                                     obj_type="Pedestrian")
+        _frame_yaml(d / "000000.yaml", pose, veh)
+    st = import_scenario(sc, tmp_path / "bag", flavor="v2v4real", frame_dt_ns=100_000_000)
+    assert st.frames == 1 and st.skipped["class_dropped"] == 1           # the pedestrian
+    fr = next(BagReader(tmp_path / "bag").frames())
+    assert sorted(fr.gt_ids.tolist()) == [5, 1_000_003]                 # one car, not two
+    car = fr.gt_boxes[list(fr.gt_ids).index(5)]
+    assert np.allclose(car[:6], CAR_BOX[:6], atol=1e-4)
+    assert np.isclose(np.cos(car[6] - CAR_BOX[6]), 1.0)
+    truck = fr.gt_boxes[list(fr.gt_ids).index(1_000_003)]
+    assert np.allclose(truck[:3], [-5.0, 30.0, 1.6], atol=1e-4)
+    assert fr.gt_classes[list(fr.gt_ids).index(1_000_003)] == "truck"
+    for agent in ("cav_0", "cav_1"):
+        p = fr.clouds[agent][0, :3].astype(np.float64)
+        T = fr.poses[agent]
+        assert np.allclose(T[:3, :3] @ p + T[:3, 3], CAR_BOX[:3], atol=2e-3)
+    # read as OPV2V (objects taken as world coordinates) the two copies land apart: the
+    # flavor matters
+    st2 = import_scenario(sc, tmp_path / "bag2")
+    fr2 = next(BagReader(tmp_path / "bag2").frames())
+    assert st2.frames == 1 and not np.allclose(fr2.gt_boxes[:, :3], CAR_BOX[:3], atol=1.0)
+
+
+def test_right_handed_folder_is_not_mirrored(tmp_path: Path) -> None:
+    sc = tmp_path / "rh" / SCEN
+    (sc / "0").mkdir(parents=True)
+    pts = np.array([[5.0, 2.0, -1.0], [1.0, -3.0, 0.5]])
+    _write_pcd(sc / "0" / "000000.pcd", pts, np.array([0.5, 0.5]), binary=True)
+    _frame_yaml(sc / "0" / "000000.yaml", [1.0, 2.0, 1.8, 0.0, 90.0, 0.0], {})
+    import_scenario(sc, tmp_path / "bag", right_handed=True)
+    fr = next(BagReader(tmp_path / "bag").frames())
+    np.testing.assert_allclose(fr.clouds["cav_0"][:, :3], pts, atol=1e-6)
+    # yaw +90 in a right-handed frame turns x towards +y
+    np.testing.assert_allclose(fr.poses["cav_0"][:3, 0], [0.0, 1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(fr.poses["cav_0"][:3, 3], [1.0, 2.0, 1.8])

@@ -1,4 +1,4 @@
-"""``v2x-ahd-import-opv2v``: OPV2V / V2XSet folders -> one bag per scenario (our layout, REP 103).
+"""``v2x-ahd-import-opv2v``: OPV2V / V2XSet / V2V4Real folders -> one bag per scenario (REP 103).
 
 Input layout: ``root/<scenario>/<agent id>/<frame>.pcd`` + ``<frame>.yaml`` (camera images and
 other files are ignored). Agent ids >= 0 are connected vehicles (``cav_<id>``), negative ids
@@ -10,6 +10,25 @@ angles that is roll' = roll, pitch' = -pitch, yaw' = -yaw with R = Rz Ry Rx. Poi
 A vehicle's ``center`` is the box-centre offset in the vehicle's own frame (CARLA's
 ``bounding_box.location``), so it is rotated by the vehicle pose (OpenCOOD adds it unrotated;
 the difference is a few centimetres for CARLA's vehicles). ``extent`` holds half sizes.
+
+V2V4Real (``--flavor v2v4real``; real data from two connected vehicles, published in this same
+folder format) differs in four ways, read from its own loader (the OpenCOOD-based V2V4Real code):
+
+* the ``vehicles`` of an agent's yaml are in *that agent's LiDAR frame* (its loader projects them
+  with the agent-to-ego matrix), not in the world as in OPV2V/V2XSet: they are moved to ``map``
+  through the agent's ``lidar_pose``;
+* ``ass_id`` links the same object seen by both vehicles (-1: seen by one only), so the union
+  de-duplicates by ``ass_id`` (others get ids unique per agent);
+* objects carry ``obj_type`` (Car, Van, Truck, Bus, Pedestrian, ...): classes come from it (the
+  vehicle classes are kept, others dropped and counted) instead of from the box size;
+* frames are numbered at 10 Hz (``--frame-dt-ms`` defaults to 100), two agents, no roadside unit.
+
+Handedness: V2V4Real's loader builds every pose with CARLA's rotator formula and its viewer
+mirrors every dataset alike, i.e. the release is stored in the CARLA (left-handed) convention,
+so it is converted exactly like OPV2V by default. ``--right-handed`` skips the conversion for a
+folder written in a right-handed frame (poses then use the same formula without the mirror); no
+V2V4Real sample is available here to confirm, so check one scene in a viewer (boxes on their
+points) the first time.
 
 Bad input never aborts a scenario silently: an agent-frame with a missing or broken yaml or pcd
 is skipped with a warning that names the file, objects with missing fields are skipped and
@@ -110,14 +129,31 @@ def _class_of(l: float, h: float) -> str:
     return "car"
 
 
-def vehicles_to_boxes(vehicles: Any, where: str, stats: ImportStats
-                      ) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """The yaml ``vehicles`` mapping -> boxes (K, 7) in map (REP 103), ids (K,), classes."""
+def _pose_matrix(pose: Any, right_handed: bool) -> np.ndarray:
+    """``[x, y, z, roll, yaw, pitch]`` -> 4x4: REP 103 from CARLA, or the raw formula unmirrored."""
+    T = carla_pose_to_matrix(pose)
+    return FLIP @ T @ FLIP if right_handed else T
+
+
+_V2V4REAL_CLASSES = {"car": "car", "van": "van", "truck": "truck", "bus": "bus",
+                     "pickup truck": "car", "pickup": "car", "semi-truck": "truck",
+                     "semi": "truck"}
+
+
+def vehicles_to_boxes(vehicles: Any, where: str, stats: ImportStats, *,
+                      T_map_lidar: np.ndarray | None = None, agent_id: int = 0,
+                      right_handed: bool = False) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """The yaml ``vehicles`` mapping -> boxes (K, 7) in map (REP 103), ids (K,), classes.
+
+    ``T_map_lidar`` given (V2V4Real): the objects are in that agent's LiDAR frame, ids come from
+    ``ass_id`` and classes from ``obj_type`` (see the module docstring).
+    """
     boxes, ids, classes = [], [], []
     if not isinstance(vehicles, dict):
         if vehicles is not None:
             stats.warn("bad_vehicles", f"{where}: 'vehicles' is not a mapping; no objects used")
         return np.zeros((0, 7)), np.zeros(0, np.int64), []
+    sign = np.array([1.0, 1.0, 1.0]) if right_handed else np.array([1.0, -1.0, 1.0])
     for vid, v in vehicles.items():
         try:
             loc = np.asarray(v["location"], dtype=np.float64).reshape(3)
@@ -125,6 +161,7 @@ def vehicles_to_boxes(vehicles: Any, where: str, stats: ImportStats
             ext = np.asarray(v["extent"], dtype=np.float64).reshape(3)
             ctr = np.asarray(v.get("center", [0.0, 0.0, 0.0]), dtype=np.float64).reshape(3)
             oid = int(vid)
+            ass = int(v.get("ass_id", -1)) if T_map_lidar is not None else -1
             if not (np.isfinite(loc).all() and np.isfinite(ang).all() and np.isfinite(ext).all()
                     and np.isfinite(ctr).all()) or (ext <= 0).any():
                 raise ValueError("non-finite value or non-positive extent")
@@ -132,12 +169,23 @@ def vehicles_to_boxes(vehicles: Any, where: str, stats: ImportStats
             stats.warn("bad_object", f"{where}: vehicle {vid!r} skipped: missing/invalid field "
                        f"({type(e).__name__}: {e})")
             continue
-        T = carla_pose_to_matrix([*loc, *ang])
-        c = T[:3, :3] @ (ctr * np.array([1.0, -1.0, 1.0])) + T[:3, 3]
+        if T_map_lidar is None:
+            cls = _class_of(2 * ext[0], 2 * ext[2])
+        else:
+            raw = str(v.get("obj_type", "Car"))
+            cls = _V2V4REAL_CLASSES.get(raw.lower(), "")
+            if not cls:
+                stats.skipped["class_dropped"] += 1
+                continue
+            oid = ass if ass >= 0 else (1 + agent_id) * 1_000_000 + oid
+        T = _pose_matrix([*loc, *ang], right_handed)
+        if T_map_lidar is not None:
+            T = T_map_lidar @ T
+        c = T[:3, :3] @ (ctr * sign) + T[:3, 3]
         boxes.append([c[0], c[1], c[2], 2 * ext[0], 2 * ext[1], 2 * ext[2],
-                      float(wrap_angle(-np.deg2rad(ang[1])))])
+                      float(wrap_angle(np.arctan2(T[1, 0], T[0, 0])))])
         ids.append(oid)
-        classes.append(_class_of(2 * ext[0], 2 * ext[2]))
+        classes.append(cls)
     return (np.asarray(boxes, dtype=np.float64).reshape(-1, 7), np.asarray(ids, dtype=np.int64),
             classes)
 
@@ -184,8 +232,14 @@ def _agents_of(scenario: Path, stats: ImportStats) -> dict[int, Path]:
 
 
 def import_scenario(scenario: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
-                    stats: ImportStats | None = None) -> ImportStats:
-    """Convert one scenario folder into the bag ``out``; ValueError when nothing is usable."""
+                    stats: ImportStats | None = None, flavor: str = "opv2v",
+                    right_handed: bool = False) -> ImportStats:
+    """Convert one scenario folder into the bag ``out``; ValueError when nothing is usable.
+
+    ``flavor``: ``opv2v`` (also V2XSet) or ``v2v4real`` (see the module docstring).
+    """
+    if flavor not in ("opv2v", "v2v4real"):
+        raise ValueError(f"flavor must be 'opv2v' or 'v2v4real', got {flavor!r}")
     from v2x_ahd_ros.bag.writer import ScenarioWriter
 
     stats = stats if stats is not None else ImportStats()
@@ -223,7 +277,7 @@ def import_scenario(scenario: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
             stats.warn("missing_field", f"{ypath}: no 'lidar_pose'; frame skipped")
             return None
         try:
-            T = carla_pose_to_matrix(meta["lidar_pose"])
+            T = _pose_matrix(meta["lidar_pose"], right_handed)
         except ValueError as e:
             stats.warn("missing_field", f"{ypath}: lidar_pose: {e}; frame skipped")
             return None
@@ -232,7 +286,8 @@ def import_scenario(scenario: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
         except PcdError as e:
             stats.warn("bad_pcd", f"{e}; frame skipped")
             return None
-        pts[:, 1] *= -1.0          # CARLA sensor frame (y right) -> REP 103 (y left)
+        if not right_handed:
+            pts[:, 1] *= -1.0      # CARLA sensor frame (y right) -> REP 103 (y left)
         return pts, T, meta
 
     heights: dict[int, float] = {}
@@ -273,7 +328,9 @@ def import_scenario(scenario: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
                 pts, T, meta = got
                 w.write_sweep(_agent_name(aid), stamp, pts, T)
                 n_ok += 1
-                b, ids, cls = vehicles_to_boxes(meta.get("vehicles"), str(ypath), stats)
+                b, ids, cls = vehicles_to_boxes(
+                    meta.get("vehicles"), str(ypath), stats, right_handed=right_handed,
+                    T_map_lidar=T if flavor == "v2v4real" else None, agent_id=aid)
                 for box, oid, c in zip(b, ids, cls, strict=False):
                     gt.setdefault(int(oid), (box, c))   # union, de-duplicated by id
             if n_ok == 0:
@@ -290,7 +347,8 @@ def import_scenario(scenario: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
 
 
 def import_root(root: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
-                force: bool = False) -> tuple[dict[str, ImportStats], dict[str, str]]:
+                force: bool = False, flavor: str = "opv2v", right_handed: bool = False
+                ) -> tuple[dict[str, ImportStats], dict[str, str]]:
     """Import every scenario folder under ``root`` (a split folder) or ``root`` itself."""
     root = Path(root)
     if not root.is_dir():
@@ -308,7 +366,8 @@ def import_root(root: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
             import shutil
             shutil.rmtree(dst)
         try:
-            done[sc.name] = import_scenario(sc, dst, frame_dt_ns=frame_dt_ns)
+            done[sc.name] = import_scenario(sc, dst, frame_dt_ns=frame_dt_ns, flavor=flavor,
+                                            right_handed=right_handed)
         except (ValueError, OSError) as e:
             failed[sc.name] = str(e)
             log.error("scenario %s failed: %s", sc, e)
@@ -319,14 +378,22 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="v2x-ahd-import-opv2v", description=__doc__.split("\n")[0])
     ap.add_argument("root", type=Path, help="a split folder (train/, test/...) or one scenario")
     ap.add_argument("--out", type=Path, required=True, help="folder for the bags (one each)")
-    ap.add_argument("--frame-dt-ms", type=float, default=50.0,
-                    help="time per frame number (OPV2V numbers frames at 20 Hz, saves every 2nd)")
+    ap.add_argument("--flavor", choices=("opv2v", "v2v4real"), default="opv2v",
+                    help="opv2v (also V2XSet; objects in the world) or v2v4real (objects in "
+                         "each agent's LiDAR frame, ass_id, obj_type)")
+    ap.add_argument("--right-handed", action="store_true",
+                    help="the folder is right-handed already: no CARLA mirror conversion")
+    ap.add_argument("--frame-dt-ms", type=float, default=None,
+                    help="time per frame number (default 50: OPV2V numbers frames at 20 Hz and "
+                         "saves every 2nd; 100 for v2v4real, 10 Hz)")
     ap.add_argument("--force", action="store_true", help="overwrite existing bags")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     try:
-        done, failed = import_root(a.root, a.out, frame_dt_ns=int(a.frame_dt_ms * 1e6),
-                                   force=a.force)
+        dt = a.frame_dt_ms if a.frame_dt_ms is not None else (
+            100.0 if a.flavor == "v2v4real" else 50.0)
+        done, failed = import_root(a.root, a.out, frame_dt_ns=int(dt * 1e6), force=a.force,
+                                   flavor=a.flavor, right_handed=a.right_handed)
     except ValueError as e:
         print(f"v2x-ahd-import-opv2v: error: {e}", file=sys.stderr)
         return 2
