@@ -141,7 +141,8 @@ def test_old_import_paths_are_the_new_modules() -> None:
 def test_convert_imports_without_rclpy() -> None:
     code = ("import sys; import v2x_ahd_ros.convert.stamps, v2x_ahd_ros.convert.pointcloud, "
             "v2x_ahd_ros.convert.detections, v2x_ahd_ros.convert.poses, "
-            "v2x_ahd_ros.convert.markers, v2x_ahd_ros.bag.reader, v2x_ahd_ros.importer.pcd; "
+            "v2x_ahd_ros.convert.markers, v2x_ahd_ros.bag.reader, v2x_ahd_ros.importer.pcd, "
+            "v2x_ahd_ros.importer.user_bag, v2x_ahd_ros.importer.dair; "
             "bad = [m for m in sys.modules if m.split('.')[0] in ('rclpy', 'sensor_msgs', "
             "'torch')]; print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
