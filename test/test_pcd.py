@@ -215,3 +215,45 @@ def test_field_errors_are_named(tmp_path: Path) -> None:
     p.write_bytes(_head("x y", "4 4", "F F", "1 1", 1, "binary") + bytes(8))
     with pytest.raises(PcdError, match=r"no field\(s\) \['z'\]"):
         read_pcd(p)
+
+
+@pytest.mark.parametrize("kind", ["binary", "binary_compressed", "ascii"])
+def test_mutated_files_give_a_pcd_error_or_a_sane_cloud(tmp_path: Path, kind: str) -> None:
+    """Seeded byte mutations of a padded-header file: never another exception, never garbage."""
+    import tracemalloc
+
+    rng = np.random.default_rng(11)
+    a = _points(40)
+    if kind == "ascii":
+        body = "\n".join(f"{r['x']} {r['y']} {r['z']} {r['intensity']}" for r in a).encode()
+        head = _head("x y z intensity", "4 4 4 4", "F F F F", "1 1 1 1", 40, kind)
+    elif kind == "binary":
+        body = _garbage_pads(a)
+        head = _head("x y z _ intensity _ timestamp _ ring _", "4 4 4 1 4 1 8 1 2 1",
+                     "F F F U F U F U U U", "1 1 1 4 1 0 1 6 1 12", 40, kind)
+    else:
+        cols = b"".join(np.ascontiguousarray(a[k]).tobytes() for k in REC48.names)
+        comp = _lzf(cols)
+        body = np.array([len(comp), len(cols)], "<u4").tobytes() + comp
+        head = _head("x y z intensity timestamp ring", "4 4 4 4 8 2", "F F F F F U",
+                     "1 1 1 1 1 1", 40, kind)
+    raw = head + body
+    p = tmp_path / "m.pcd"
+    for _ in range(150):
+        b = bytearray(raw)
+        for pos in rng.integers(0, len(b), rng.integers(1, 6)):
+            b[pos] = int(rng.integers(0, 256))
+        if rng.random() < 0.3:
+            b = b[: int(rng.integers(0, len(b)))]
+        p.write_bytes(bytes(b))
+        tracemalloc.start()
+        try:
+            out = read_pcd(p)
+        except PcdError:
+            continue
+        finally:
+            peak = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+            assert peak < 64 * 2**20
+        assert out.ndim == 2 and out.shape[1] == 4 and np.isfinite(out[:, :3]).all()
+        assert ((out[:, 3] >= 0) & (out[:, 3] <= 1)).all()

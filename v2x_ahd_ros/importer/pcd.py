@@ -264,6 +264,10 @@ def _read_compressed(path: Path, raw: bytes, pos: int, fields: list[_Field], n: 
         raise PcdError(f"{path}: binary_compressed data has no size header")
     csize, usize = np.frombuffer(raw, "<u4", 2, pos)
     need = n * sum(f.nbytes for f in fields)
+    # LZF expands at most ~88x (a 3-byte token copies 264 bytes): a larger claim is corrupt, and
+    # is refused before the output buffer is allocated.
+    if int(usize) > 100 * int(csize) + 1024:
+        raise PcdError(f"{path}: binary_compressed claims {usize} bytes from {csize} compressed")
     if int(usize) != need:
         raise PcdError(f"{path}: binary_compressed holds {usize} bytes, the fields need {need}")
     if len(raw) - pos - 8 < csize:
@@ -351,8 +355,9 @@ def _first(col: np.ndarray) -> np.ndarray:
 def read_pcd(path: Path) -> np.ndarray:
     """Read a .pcd with x y z and intensity (a field, or packed in ``rgb`` as OPV2V does).
 
-    Returns (N, 4) float32 x, y, z, intensity in [0, 1] (0-255 intensities are scaled), in the
-    file's own frame; points with non-finite coordinates are dropped.
+    Returns (N, 4) float32 x, y, z, intensity in [0, 1] (0-255 intensities are scaled, then
+    clipped; non-finite ones are 0), in the file's own frame; points with non-finite coordinates
+    are dropped.
     """
     cloud = read_pcd_fields(path, require=("x", "y", "z"))
     f = cloud.fields
@@ -361,7 +366,8 @@ def read_pcd(path: Path) -> np.ndarray:
     out[:, 0], out[:, 1], out[:, 2] = (_first(f[c]) for c in "xyz")
     if "intensity" in f:
         i = _first(f["intensity"]).astype(np.float32)
-        out[:, 3] = i / 255.0 if i.size and np.nanmax(i) > 1.0 else i
+        finite = i[np.isfinite(i)]
+        out[:, 3] = i / 255.0 if finite.size and finite.max() > 1.0 else i
     elif "rgb" in f:
         rgb = _first(f["rgb"])
         bits = np.ascontiguousarray(rgb).view(np.uint32) if rgb.dtype.kind == "f" \
@@ -369,5 +375,7 @@ def read_pcd(path: Path) -> np.ndarray:
         out[:, 3] = ((bits >> 16) & 0xFF).astype(np.float32) / 255.0
     else:
         out[:, 3] = 0.0
+    # As cloud_to_xyzi: non-finite intensities become 0, the rest is clipped to [0, 1].
+    out[:, 3] = np.clip(np.nan_to_num(out[:, 3], nan=0.0, posinf=0.0, neginf=0.0), 0.0, 1.0)
     ok = np.isfinite(out[:, :3]).all(axis=1)
     return out[ok]
