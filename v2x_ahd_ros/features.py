@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from v2x_ahd_ros.convert.stamps import ns_to_stamp as _ns_to_stamp
+from v2x_ahd_ros.convert.stamps import stamp_to_ns  # re-exported (the one stamp helper)
 from v2x_ahd_ros.geometry import is_rigid_transform, pose_to_matrix, set_pose
 
 __all__ = [
@@ -103,18 +105,13 @@ def grid_dict(grid: Any, stride: int) -> dict[str, float | int]:
     }
 
 
-def stamp_to_ns(stamp: Any) -> int:
-    """``builtin_interfaces/Time`` (object or dict with sec/nanosec) -> int nanoseconds."""
-    if isinstance(stamp, dict):
-        return int(stamp["sec"]) * 1_000_000_000 + int(stamp["nanosec"])
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def ns_to_stamp(stamp_ns: int) -> tuple[int, int]:
-    """int nanoseconds -> (sec, nanosec); negative stamps are rejected (ROS Time is unsigned)."""
-    if stamp_ns < 0:
-        raise FeatureError("stamp", f"negative stamp {stamp_ns} ns")
-    return int(stamp_ns // 1_000_000_000), int(stamp_ns % 1_000_000_000)
+    """int nanoseconds -> (sec, nanosec) (convert.stamps); a stamp ROS Time cannot hold raises
+    FeatureError("stamp")."""
+    try:
+        return _ns_to_stamp(stamp_ns)
+    except ValueError as e:
+        raise FeatureError("stamp", str(e)) from None
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ from v2x_ahd_ros.bag.layout import (
 from v2x_ahd_ros.bag.records import BagError, BagMessage, McapRecordStream
 from v2x_ahd_ros.convert.detections import detections_to_boxes
 from v2x_ahd_ros.convert.pointcloud import PointCloudError, cloud_to_xyzi
+from v2x_ahd_ros.convert.stamps import NS_PER_S
 from v2x_ahd_ros.geometry import pose_to_matrix
 
 __all__ = ["FrameInfo", "SceneAssembler", "SceneFrame"]
@@ -71,7 +72,7 @@ def _header_stamp(data: bytes | memoryview) -> int:
     if data[0] != 0 or data[1] not in (0, 1):
         raise ValueError(f"unsupported CDR encapsulation 0x{data[0]:02x}{data[1]:02x}")
     sec, nsec = struct.unpack_from("<iI" if data[1] == 1 else ">iI", data, 4)
-    return sec * 1_000_000_000 + nsec
+    return sec * NS_PER_S + nsec
 
 
 def _object_id(text: str) -> int:
