@@ -147,3 +147,16 @@ def test_convert_imports_without_rclpy() -> None:
             "'torch')]; print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_cdr_header_stamp_reads_the_serialized_header() -> None:
+    from v2x_ahd_ros.convert.stamps import cdr_header_stamp
+
+    ts = get_typestore()
+    raw = ts.serialize_cdr(cloud_msg(CloudClasses.from_typestore(ts), _cloud(3), T0, "f"),
+                           "sensor_msgs/msg/PointCloud2")
+    assert cdr_header_stamp(raw) == T0
+    with pytest.raises(ValueError, match="too short"):
+        cdr_header_stamp(b"\x00\x01\x00")
+    with pytest.raises(ValueError, match="unsupported CDR encapsulation 0x0007"):
+        cdr_header_stamp(b"\x00\x07" + bytes(20))

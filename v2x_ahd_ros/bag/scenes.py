@@ -33,7 +33,7 @@ from v2x_ahd_ros.bag.layout import (
 from v2x_ahd_ros.bag.records import BagError, BagMessage, McapRecordStream
 from v2x_ahd_ros.convert.detections import detections_to_boxes
 from v2x_ahd_ros.convert.pointcloud import PointCloudError, cloud_to_xyzi
-from v2x_ahd_ros.convert.stamps import NS_PER_S
+from v2x_ahd_ros.convert.stamps import cdr_header_stamp
 from v2x_ahd_ros.geometry import pose_to_matrix
 
 __all__ = ["FrameInfo", "SceneAssembler", "SceneFrame"]
@@ -61,18 +61,6 @@ class FrameInfo:
     log_range: tuple[int, int]             # min/max log time of the frame's messages
     sweeps: frozenset[str]                 # agents with a cloud message at this stamp
     poses: dict[str, np.ndarray]           # agent -> T_map_sensor
-
-
-def _header_stamp(data: bytes | memoryview) -> int:
-    """Stamp of the std_msgs/Header that starts the message, read from the CDR bytes directly."""
-    if len(data) < 12:
-        raise ValueError(f"{len(data)} bytes is too short for a header")
-    # Encapsulation id: 0x0000 = CDR BE, 0x0001 = CDR LE (what rosbags decodes). Anything else
-    # (XCDR2, parameter lists, garbage) would give a bogus stamp and a frame of its own.
-    if data[0] != 0 or data[1] not in (0, 1):
-        raise ValueError(f"unsupported CDR encapsulation 0x{data[0]:02x}{data[1]:02x}")
-    sec, nsec = struct.unpack_from("<iI" if data[1] == 1 else ">iI", data, 4)
-    return sec * NS_PER_S + nsec
 
 
 def _object_id(text: str) -> int:
@@ -235,7 +223,7 @@ class SceneAssembler:
             if r is None:
                 continue
             try:
-                stamp = _header_stamp(m.data)
+                stamp = cdr_header_stamp(m.data)
             except (ValueError, struct.error, IndexError) as e:
                 self._problem("undecodable", f"{m.file}: topic {m.topic} at log time "
                               f"{m.log_time_ns}: no readable header ({e}); skipped", key=m.topic)

@@ -6,10 +6,11 @@ no ROS. Integer nanoseconds throughout: float seconds lose nanoseconds past 2**5
 
 from __future__ import annotations
 
+import struct
 from typing import Any
 
-__all__ = ["NS_PER_S", "duration_to_ns", "ns_to_stamp", "seconds_to_ns", "set_duration",
-           "set_stamp", "stamp_to_ns"]
+__all__ = ["NS_PER_S", "cdr_header_stamp", "duration_to_ns", "ns_to_stamp", "seconds_to_ns",
+           "set_duration", "set_stamp", "stamp_to_ns"]
 
 NS_PER_S = 1_000_000_000
 
@@ -54,3 +55,16 @@ def set_duration(duration: Any, seconds: float) -> Any:
     """Write a Duration in place from seconds (rounded to the nanosecond; may be negative)."""
     duration.sec, duration.nanosec = divmod(seconds_to_ns(seconds), NS_PER_S)
     return duration
+
+
+def cdr_header_stamp(data: bytes | memoryview) -> int:
+    """Stamp of the std_msgs/Header that starts a serialized message, read from the CDR bytes
+    (no deserialization: bags are grouped and matched by it cheaply). Raises ValueError."""
+    if len(data) < 12:
+        raise ValueError(f"{len(data)} bytes is too short for a header")
+    # Encapsulation id: 0x0000 = CDR BE, 0x0001 = CDR LE (what rosbags decodes). Anything else
+    # (XCDR2, parameter lists, garbage) would give a bogus stamp and a frame of its own.
+    if data[0] != 0 or data[1] not in (0, 1):
+        raise ValueError(f"unsupported CDR encapsulation 0x{data[0]:02x}{data[1]:02x}")
+    sec, nsec = struct.unpack_from("<iI" if data[1] == 1 else ">iI", data, 4)
+    return sec * NS_PER_S + nsec

@@ -44,7 +44,7 @@ import yaml
 from v2x_ahd_ros.bag.layout import AGENT_INFRASTRUCTURE, AGENT_VEHICLE, AgentInfo
 from v2x_ahd_ros.convert.detections import detections_to_boxes
 from v2x_ahd_ros.convert.pointcloud import cloud_to_xyzi
-from v2x_ahd_ros.convert.stamps import NS_PER_S
+from v2x_ahd_ros.convert.stamps import NS_PER_S, cdr_header_stamp, stamp_to_ns
 from v2x_ahd_ros.geometry import transform_boxes, transform_points
 from v2x_ahd_ros.importer.labels import (
     LabelError,
@@ -215,12 +215,6 @@ def _open(path: Path) -> Any:
     return r
 
 
-def _stamp_of(raw: bytes | memoryview) -> int:
-    from v2x_ahd_ros.bag.scenes import _header_stamp
-
-    return _header_stamp(raw)
-
-
 def _match(ref: np.ndarray, stamps: np.ndarray, tol: int) -> dict[int, int]:
     """stamp -> index of the nearest reference stamp within ``tol``, one stamp per reference."""
     if not len(ref) or not len(stamps):
@@ -351,7 +345,7 @@ def import_bag(src: Path, mapping: BagMapping, out: Path, *, force: bool = False
                 if c.msgtype != "sensor_msgs/msg/PointCloud2":
                     raise ValueError(f"{src}: {c.topic} is {c.msgtype}, not PointCloud2")
                 try:
-                    stamps[name].append(_stamp_of(raw))
+                    stamps[name].append(cdr_header_stamp(raw))
                 except (ValueError, IndexError) as e:
                     st.warn("bad_cloud", f"{c.topic}: no readable header ({e}); skipped")
                     continue
@@ -360,9 +354,8 @@ def import_bag(src: Path, mapping: BagMapping, out: Path, *, force: bool = False
             else:
                 try:
                     msg = reader.deserialize(raw, c.msgtype)
-                    det_msgs.append((int(msg.header.stamp.sec) * NS_PER_S
-                                     + int(msg.header.stamp.nanosec),
-                                     str(msg.header.frame_id), detections_to_boxes(msg)))
+                    det_msgs.append((stamp_to_ns(msg.header.stamp), str(msg.header.frame_id),
+                                     detections_to_boxes(msg)))
                 except Exception as e:  # noqa: BLE001
                     st.warn("bad_label", f"{c.topic}: undecodable labels message ({e}); skipped")
         for n, a in agents.items():
@@ -480,7 +473,7 @@ def import_bag(src: Path, mapping: BagMapping, out: Path, *, force: bool = False
                 n = by_topic[c.topic]
                 a = agents[n]
                 try:
-                    s = _stamp_of(raw)
+                    s = cdr_header_stamp(raw)
                 except (ValueError, IndexError):
                     continue                                   # counted in pass 1
                 k = a.frame_of.get(s)
