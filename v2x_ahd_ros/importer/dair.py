@@ -269,13 +269,13 @@ def import_dair(root: Path, out: Path, *, labels: str = "cooperative",
                             "cooperative-vehicle-infrastructure folder)")
     if labels not in ("cooperative", "vehicle"):
         raise ValueError(f"labels must be 'cooperative' or 'vehicle', got {labels!r}")
-    st0 = ImportStats()
+    st0 = ImportStats(logger=log)
     groups = _pairs(root, st0)
     if not groups:
         raise DairError(f"{root}: no usable cooperative pair (see warnings)")
     done: dict[str, ImportStats] = {}
     for batch, pairs in sorted(groups.items()):
-        st = ImportStats()
+        st = ImportStats(logger=log)
         st.skipped.update(st0.skipped)
         dst = Path(out) / f"dair_{batch}"
         if dst.exists():

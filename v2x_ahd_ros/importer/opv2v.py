@@ -64,16 +64,19 @@ FLIP = np.diag([1.0, -1.0, 1.0, 1.0])
 
 @dataclass
 class ImportStats:
+    """What an importer wrote, and what it skipped (counted by reason, with the warnings)."""
+
     frames: int = 0
     sweeps: int = 0
     objects: int = 0
     skipped: Counter = field(default_factory=Counter)
     warnings: list[str] = field(default_factory=list)
+    logger: logging.Logger = field(default=log, repr=False)   # the importer's own logger
 
     def warn(self, reason: str, text: str) -> None:
         self.skipped[reason] += 1
         self.warnings.append(text)
-        log.warning(text)
+        self.logger.warning(text)
 
 
 # -- YAML ------------------------------------------------------------------------------------

@@ -308,7 +308,7 @@ def import_bag(src: Path, mapping: BagMapping, out: Path, *, force: bool = False
         if not force:
             raise ValueError(f"{out}: exists (use --force)")
         shutil.rmtree(out)
-    st = ImportStats()
+    st = ImportStats(logger=log)
     tol = int(mapping.sync_tolerance_ms * 1e6)
     agents = {a.name: _Agent(a) for a in mapping.agents}
     by_topic = {a.points_topic: a.name for a in mapping.agents}
