@@ -278,3 +278,54 @@ def test_imported_robot_bag_trains_one_step_and_evaluates(tmp_path: Path) -> Non
                       "--out-json", str(tmp_path / "eval.json")]) == 0
     rep = json.loads((tmp_path / "eval.json").read_text())
     assert rep["counts"]["frames"] == 3 and rep["counts"]["gt"] > 0, rep["counts"]
+
+
+def test_cloud_in_base_link_and_an_agent_world_frame_placed_through_tf(tmp_path: Path) -> None:
+    """Clouds published in base_link are moved into the sensor frame; an agent whose world is
+    'site' is placed in 'map' through a static map -> site edge; labels matched by a stamps file."""
+    rng = np.random.default_rng(3)
+    w = _Writer(tmp_path / "b", "sqlite3")
+    cc = CloudClasses.from_typestore(w.ts)
+    t0 = 1_700_000_000 * 1_000_000_000
+    T_map_site = se3([100.0, -40.0, 0.0], [0.0, 0.0, np.sin(0.2), np.cos(0.2)])
+    w.put("/tf_static", "tf2_msgs/msg/TFMessage", t0, tf_message_rosbags(w.ts, [
+        TfEdge("map", "site", t0, T_map_site), TfEdge("base_link", "velodyne", t0, T_BASE_VELO)]))
+    truth = []
+    for k in range(3):
+        s = t0 + k * 100 * MS
+        T_site_base = se3([5.0 * k, 1.0, 0.0], [0.0, 0.0, np.sin(0.05 * k), np.cos(0.05 * k)])
+        w.put("/tf", "tf2_msgs/msg/TFMessage", s, tf_message_rosbags(
+            w.ts, [TfEdge("site", "base_link", s, T_site_base)]))
+        pts_v = rng.uniform(-30, 30, (400, 4)).astype(np.float32)
+        pts_v[:, 3] = 0.5
+        pts_b = pts_v.copy()
+        pts_b[:, :3] = (pts_v[:, :3].astype(np.float64) @ T_BASE_VELO[:3, :3].T
+                        + T_BASE_VELO[:3, 3]).astype(np.float32)
+        w.put("/points_base", "sensor_msgs/msg/PointCloud2", s, cloud_msg(cc, pts_b, s,
+                                                                        "base_link"))
+        truth.append((pts_v, T_map_site @ T_site_base @ T_BASE_VELO))
+    w.close()
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    for k in (0, 2):                       # labels for the 1st and 3rd sweep only
+        (labels / f"{k:06d}.json").write_text(json.dumps([{
+            "psr": {"position": {"x": 10.0 + k, "y": 2.0, "z": -1.0},
+                    "scale": {"x": 4.0, "y": 1.8, "z": 1.5},
+                    "rotation": {"x": 0.0, "y": 0.0, "z": 0.3}},
+            "obj_type": "Car", "obj_id": "7"}]))
+    (tmp_path / "stamps.txt").write_text(f"{t0 / 1e9:.3f}\n{(t0 + 200 * MS) / 1e9:.3f}\n")
+    (tmp_path / "m.yaml").write_text("""
+agents: [{name: cav_0, points_topic: /points_base, sensor_frame: velodyne, world_frame: site,
+          sensor_height: 1.6}]
+labels: {source: sustech, dir: labels, match: stamps, stamps_file: stamps.txt}
+""")
+    st = import_bag(tmp_path / "b", load_mapping(tmp_path / "m.yaml"), tmp_path / "out")
+    assert st.frames == 3 and st.objects == 2
+    assert st.skipped["frame_without_labels"] == 1
+    got = list(BagReader(tmp_path / "out").frames())
+    for g, (pts_v, T) in zip(got, truth, strict=True):
+        np.testing.assert_allclose(g.clouds["cav_0"][:, :3], pts_v[:, :3], atol=2e-5)
+        np.testing.assert_allclose(g.poses["cav_0"], T, atol=1e-9)
+    np.testing.assert_allclose(got[2].gt_boxes[0, :3],
+                               (truth[2][1] @ [12.0, 2.0, -1.0, 1.0])[:3], atol=1e-9)
+    assert got[0].gt_ids.tolist() == [7] and len(got[1].gt_ids) == 0

@@ -15,7 +15,9 @@ How it works (two passes over the input, memory bounded by a few sweeps):
    with the frame's stamp, since this layout groups a frame by one header stamp; the pose of a
    sweep is looked up at the sweep's *own* stamp (``world_frame <- sensor_frame`` through the tf
    chain, interpolated), so the geometry is exact and only the time label moves (by at most the
-   tolerance). Clouds published in another frame than ``sensor_frame`` are moved into it.
+   tolerance). An agent whose ``world_frame`` differs from the mapping's is placed in the
+   mapping's ``world_frame`` through tf (that edge must be in the bag, e.g. on ``/tf_static``).
+   Clouds published in another frame than ``sensor_frame`` are moved into it.
 3. Labels: file labels (KITTI, SUSTech) are in the LiDAR frame of ``labels.agent`` (default: the
    reference agent), one file per sweep: the i-th file (sorted by name) belongs to the i-th sweep
    (``match: index``, ``first_sweep`` skips sweeps), or to the sweep nearest to the i-th line of a
@@ -480,7 +482,8 @@ def import_bag(src: Path, mapping: BagMapping, out: Path, *, force: bool = False
                 if k is None or n in pending.get(k, {}):
                     continue
                 slot = pending.setdefault(k, {})
-                slot[n] = _sweep(reader, c, raw, a, s, tf, world_of(a), sensor_of, st)
+                slot[n] = _sweep(reader, c, raw, a, s, tf, world_of(a), mapping.world_frame,
+                                 sensor_of, st)
                 flush(k)
             flush(None)
     finally:
@@ -505,7 +508,7 @@ def _stamps_file_sweeps(path: Path, sweeps: np.ndarray, n: int, tol: int,
     return [int(sweeps[got[int(s)]]) if int(s) in got else -1 for s in arr[:n]]
 
 
-def _sweep(reader: Any, c: Any, raw: Any, a: _Agent, s: int, tf: Any, world: str,
+def _sweep(reader: Any, c: Any, raw: Any, a: _Agent, s: int, tf: Any, world: str, out_world: str,
            sensor_of: Any, st: ImportStats) -> tuple[np.ndarray, np.ndarray] | None:
     """Decode one sweep into its sensor frame and look its pose up (None when unusable)."""
     from v2x_ahd_ros.tf import TfError
@@ -523,9 +526,11 @@ def _sweep(reader: Any, c: Any, raw: Any, a: _Agent, s: int, tf: Any, world: str
     sframe = sensor_of(a, cframe)
     try:
         T = tf.lookup(world, sframe, s)
+        if world.lstrip("/") != out_world.lstrip("/"):
+            # The agent's own world frame, placed in the bag's through tf (e.g. a static edge).
+            T = tf.lookup(out_world, world, s) @ T
         if cframe.lstrip("/") != sframe.lstrip("/"):
             pts = transform_points(tf.lookup(sframe, cframe, s), pts).astype(np.float32)
-            st.skipped["reframed_cloud"] += 1
     except TfError as e:
         st.warn("no_pose", f"{where}: no pose {world} <- {sframe}: {e}; skipped")
         return None
