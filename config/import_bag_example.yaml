@@ -13,7 +13,8 @@ agents:
   - name: cav_0                          # the name in the layout (cav_N / rsu_N style)
     points_topic: /sensing/lidar/top/points
     sensor_frame: velodyne_top           # default: the clouds' header frame_id
-    world_frame: map                     # default: world_frame above
+    world_frame: map                     # default: world_frame above (another one is placed
+                                         # in it through tf, e.g. a static map -> site edge)
     agent_type: vehicle                  # vehicle | infrastructure
     sensor_height: "tf:base_footprint"   # metres, "auto" (ground ring) or "tf:<ground frame>"
     intensity_scale: auto                # auto, or the divisor that maps intensity to [0, 1]
