@@ -1,4 +1,4 @@
-"""``v2x-ahd-import-opv2v``: OPV2V / V2XSet folders -> one bag per scenario (our layout, REP 103).
+"""``v2x-ahd-import-opv2v``: OPV2V / V2XSet / V2V4Real folders -> one bag per scenario (REP 103).
 
 Input layout: ``root/<scenario>/<agent id>/<frame>.pcd`` + ``<frame>.yaml`` (camera images and
 other files are ignored). Agent ids >= 0 are connected vehicles (``cav_<id>``), negative ids
@@ -10,6 +10,25 @@ angles that is roll' = roll, pitch' = -pitch, yaw' = -yaw with R = Rz Ry Rx. Poi
 A vehicle's ``center`` is the box-centre offset in the vehicle's own frame (CARLA's
 ``bounding_box.location``), so it is rotated by the vehicle pose (OpenCOOD adds it unrotated;
 the difference is a few centimetres for CARLA's vehicles). ``extent`` holds half sizes.
+
+V2V4Real (``--flavor v2v4real``; real data from two connected vehicles, published in this same
+folder format) differs in four ways, read from its own loader (the OpenCOOD-based V2V4Real code):
+
+* the ``vehicles`` of an agent's yaml are in *that agent's LiDAR frame* (its loader projects them
+  with the agent-to-ego matrix), not in the world as in OPV2V/V2XSet: they are moved to ``map``
+  through the agent's ``lidar_pose``;
+* ``ass_id`` links the same object seen by both vehicles (-1: seen by one only), so the union
+  de-duplicates by ``ass_id`` (others get ids unique per agent);
+* objects carry ``obj_type`` (Car, Van, Truck, Bus, Pedestrian, ...): classes come from it (the
+  vehicle classes are kept, others dropped and counted) instead of from the box size;
+* frames are numbered at 10 Hz (``--frame-dt-ms`` defaults to 100), two agents, no roadside unit.
+
+Handedness: V2V4Real's loader builds every pose with CARLA's rotator formula and its viewer
+mirrors every dataset alike, i.e. the release is stored in the CARLA (left-handed) convention,
+so it is converted exactly like OPV2V by default. ``--right-handed`` skips the conversion for a
+folder written in a right-handed frame (poses then use the same formula without the mirror); no
+V2V4Real sample is available here to confirm, so check one scene in a viewer (boxes on their
+points) the first time.
 
 Bad input never aborts a scenario silently: an agent-frame with a missing or broken yaml or pcd
 is skipped with a warning that names the file, objects with missing fields are skipped and
@@ -33,31 +52,31 @@ import yaml
 
 from v2x_ahd_ros.bag.layout import AGENT_INFRASTRUCTURE, AGENT_VEHICLE, AgentInfo
 from v2x_ahd_ros.geometry import rpy_to_rot, wrap_angle
+from v2x_ahd_ros.importer.pcd import PcdError, read_pcd  # re-exported: older imports
 
 __all__ = ["ImportStats", "PcdError", "carla_pose_to_matrix", "import_root", "import_scenario",
-           "load_yaml", "main", "read_pcd", "vehicles_to_boxes"]
+           "load_yaml", "main", "read_pcd", "sensor_height_from_ground", "vehicles_to_boxes"]
 
 log = logging.getLogger("v2x_ahd_ros.importer.opv2v")
 
 FLIP = np.diag([1.0, -1.0, 1.0, 1.0])
 
 
-class PcdError(ValueError):
-    """A .pcd file cannot be read; the message names the file and the problem."""
-
-
 @dataclass
 class ImportStats:
+    """What an importer wrote, and what it skipped (counted by reason, with the warnings)."""
+
     frames: int = 0
     sweeps: int = 0
     objects: int = 0
     skipped: Counter = field(default_factory=Counter)
     warnings: list[str] = field(default_factory=list)
+    logger: logging.Logger = field(default=log, repr=False)   # the importer's own logger
 
     def warn(self, reason: str, text: str) -> None:
         self.skipped[reason] += 1
         self.warnings.append(text)
-        log.warning(text)
+        self.logger.warning(text)
 
 
 # -- YAML ------------------------------------------------------------------------------------
@@ -89,108 +108,6 @@ def load_yaml(path: Path) -> dict[str, Any]:
     return data
 
 
-# -- PCD -------------------------------------------------------------------------------------
-_PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("U", 1): "<u1", ("U", 2): "<u2",
-              ("U", 4): "<u4", ("I", 1): "<i1", ("I", 2): "<i2", ("I", 4): "<i4"}
-
-
-def _first(arr: np.ndarray, name: str) -> np.ndarray:
-    """A field's values; for COUNT > 1 its first element (as for PointCloud2 fields)."""
-    col = arr[name]
-    return col[:, 0] if col.ndim > 1 else col
-
-
-def read_pcd(path: Path) -> np.ndarray:
-    """Read an ASCII or binary .pcd with x y z and intensity (packed in ``rgb`` or a field).
-
-    Returns (N, 4) float32 x, y, z, intensity in [0, 1], in the file's (CARLA) frame; points
-    with non-finite coordinates are dropped.
-    """
-    try:
-        raw = Path(path).read_bytes()
-    except OSError as e:
-        raise PcdError(f"{path}: cannot read: {e}") from e
-    header: dict[str, list[str]] = {}
-    pos = 0
-    while True:
-        end = raw.find(b"\n", pos)
-        if end < 0:
-            raise PcdError(f"{path}: header has no DATA line")
-        line = raw[pos:end].decode("ascii", errors="replace").strip()
-        pos = end + 1
-        if not line or line.startswith("#"):
-            continue
-        key, *vals = line.split()
-        header[key.upper()] = vals
-        if key.upper() == "DATA":
-            break
-    names = header.get("FIELDS", [])
-    missing = [k for k in ("x", "y", "z") if k not in names]
-    if missing:
-        raise PcdError(f"{path}: no field(s) {missing} (fields: {names})")
-    try:
-        sizes = [int(v) for v in header["SIZE"]]
-        types = header["TYPE"]
-        counts = [int(v) for v in header.get("COUNT", ["1"] * len(names))]
-        n = int(header["POINTS"][0]) if "POINTS" in header else int(header["WIDTH"][0]) * int(
-            header.get("HEIGHT", ["1"])[0])
-        kind = header["DATA"][0].lower()
-    except KeyError as e:
-        raise PcdError(f"{path}: malformed header (no {e.args[0]} line)") from e
-    except (ValueError, IndexError) as e:
-        raise PcdError(f"{path}: malformed header ({e})") from e
-    if not (len(names) == len(sizes) == len(types) == len(counts)):
-        raise PcdError(f"{path}: FIELDS/SIZE/TYPE/COUNT lengths differ")
-    if n < 0 or min(counts, default=1) < 1:
-        raise PcdError(f"{path}: malformed header (POINTS {n}, COUNT {counts})")
-    try:
-        dt = np.dtype([(nm, _PCD_TYPES[(t.upper(), s)], (c,)) if c > 1 else
-                       (nm, _PCD_TYPES[(t.upper(), s)])
-                       for nm, s, t, c in zip(names, sizes, types, counts, strict=False)])
-    except KeyError as e:
-        raise PcdError(f"{path}: unsupported field type/size {e}") from e
-    if kind == "ascii":
-        try:
-            vals = np.array(raw[pos:].split(), dtype=np.float64)
-        except ValueError as e:
-            raise PcdError(f"{path}: non-numeric ASCII data ({e})") from e
-        width = sum(counts)
-        if vals.size < n * width:
-            raise PcdError(f"{path}: {vals.size // max(width, 1)} points of data, header says {n}")
-        vals = vals[: n * width].reshape(n, width)
-        arr = np.empty(n, dtype=dt)
-        col = 0
-        for nm, c in zip(names, counts, strict=False):
-            tgt = arr[nm]
-            if np.issubdtype(tgt.dtype, np.floating) or c > 1:
-                arr[nm] = vals[:, col] if c == 1 else vals[:, col:col + c]
-            else:
-                arr[nm] = vals[:, col].astype(tgt.dtype)
-            col += c
-        # A float rgb's parsed decimal, cast to float32 above, carries the packed colour bits.
-    elif kind == "binary":
-        need = n * dt.itemsize
-        if len(raw) - pos < need:
-            raise PcdError(f"{path}: truncated binary data ({len(raw) - pos} of {need} bytes)")
-        arr = np.frombuffer(raw, dtype=dt, count=n, offset=pos)
-    else:
-        raise PcdError(f"{path}: DATA {kind} not supported (ascii or binary)")
-    out = np.empty((n, 4), dtype=np.float32)
-    out[:, 0], out[:, 1], out[:, 2] = (_first(arr, c) for c in "xyz")
-    if "intensity" in names:
-        i = _first(arr, "intensity").astype(np.float32)
-        out[:, 3] = i / 255.0 if i.size and np.nanmax(i) > 1.0 else i
-    elif "rgb" in names:
-        rgb = _first(arr, "rgb")
-        bits = np.ascontiguousarray(rgb).view(np.uint32) if rgb.dtype.kind == "f" \
-            else rgb.astype(np.uint32)
-        out[:, 3] = ((bits >> 16) & 0xFF).astype(np.float32) / 255.0
-    else:
-        out[:, 3] = 0.0
-    ok = np.isfinite(out[:, :3]).all(axis=1)
-    return out[ok]
-
-
 # -- coordinates -----------------------------------------------------------------------------
 def carla_pose_to_matrix(pose: Any) -> np.ndarray:
     """CARLA [x, y, z, roll, yaw, pitch] (left-handed, degrees) -> REP 103 4x4 T (float64)."""
@@ -215,14 +132,31 @@ def _class_of(l: float, h: float) -> str:
     return "car"
 
 
-def vehicles_to_boxes(vehicles: Any, where: str, stats: ImportStats
-                      ) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """The yaml ``vehicles`` mapping -> boxes (K, 7) in map (REP 103), ids (K,), classes."""
+def _pose_matrix(pose: Any, right_handed: bool) -> np.ndarray:
+    """``[x, y, z, roll, yaw, pitch]`` -> 4x4: REP 103 from CARLA, or the raw formula unmirrored."""
+    T = carla_pose_to_matrix(pose)
+    return FLIP @ T @ FLIP if right_handed else T
+
+
+_V2V4REAL_CLASSES = {"car": "car", "van": "van", "truck": "truck", "bus": "bus",
+                     "pickup truck": "car", "pickup": "car", "semi-truck": "truck",
+                     "semi": "truck"}
+
+
+def vehicles_to_boxes(vehicles: Any, where: str, stats: ImportStats, *,
+                      T_map_lidar: np.ndarray | None = None, agent_id: int = 0,
+                      right_handed: bool = False) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """The yaml ``vehicles`` mapping -> boxes (K, 7) in map (REP 103), ids (K,), classes.
+
+    ``T_map_lidar`` given (V2V4Real): the objects are in that agent's LiDAR frame, ids come from
+    ``ass_id`` and classes from ``obj_type`` (see the module docstring).
+    """
     boxes, ids, classes = [], [], []
     if not isinstance(vehicles, dict):
         if vehicles is not None:
             stats.warn("bad_vehicles", f"{where}: 'vehicles' is not a mapping; no objects used")
         return np.zeros((0, 7)), np.zeros(0, np.int64), []
+    sign = np.array([1.0, 1.0, 1.0]) if right_handed else np.array([1.0, -1.0, 1.0])
     for vid, v in vehicles.items():
         try:
             loc = np.asarray(v["location"], dtype=np.float64).reshape(3)
@@ -230,6 +164,7 @@ def vehicles_to_boxes(vehicles: Any, where: str, stats: ImportStats
             ext = np.asarray(v["extent"], dtype=np.float64).reshape(3)
             ctr = np.asarray(v.get("center", [0.0, 0.0, 0.0]), dtype=np.float64).reshape(3)
             oid = int(vid)
+            ass = int(v.get("ass_id", -1)) if T_map_lidar is not None else -1
             if not (np.isfinite(loc).all() and np.isfinite(ang).all() and np.isfinite(ext).all()
                     and np.isfinite(ctr).all()) or (ext <= 0).any():
                 raise ValueError("non-finite value or non-positive extent")
@@ -237,12 +172,23 @@ def vehicles_to_boxes(vehicles: Any, where: str, stats: ImportStats
             stats.warn("bad_object", f"{where}: vehicle {vid!r} skipped: missing/invalid field "
                        f"({type(e).__name__}: {e})")
             continue
-        T = carla_pose_to_matrix([*loc, *ang])
-        c = T[:3, :3] @ (ctr * np.array([1.0, -1.0, 1.0])) + T[:3, 3]
+        if T_map_lidar is None:
+            cls = _class_of(2 * ext[0], 2 * ext[2])
+        else:
+            raw = str(v.get("obj_type", "Car"))
+            cls = _V2V4REAL_CLASSES.get(raw.lower(), "")
+            if not cls:
+                stats.skipped["class_dropped"] += 1
+                continue
+            oid = ass if ass >= 0 else (1 + agent_id) * 1_000_000 + oid
+        T = _pose_matrix([*loc, *ang], right_handed)
+        if T_map_lidar is not None:
+            T = T_map_lidar @ T
+        c = T[:3, :3] @ (ctr * sign) + T[:3, 3]
         boxes.append([c[0], c[1], c[2], 2 * ext[0], 2 * ext[1], 2 * ext[2],
-                      float(wrap_angle(-np.deg2rad(ang[1])))])
+                      float(wrap_angle(np.arctan2(T[1, 0], T[0, 0])))])
         ids.append(oid)
-        classes.append(_class_of(2 * ext[0], 2 * ext[2]))
+        classes.append(cls)
     return (np.asarray(boxes, dtype=np.float64).reshape(-1, 7), np.asarray(ids, dtype=np.int64),
             classes)
 
@@ -263,7 +209,7 @@ def _start_ns(scenario: Path) -> int:
     return 1_600_000_000 * 1_000_000_000
 
 
-def _ground_height(points: np.ndarray, fallback: float) -> float:
+def sensor_height_from_ground(points: np.ndarray, fallback: float) -> float:
     """Sensor height from the ground ring: the densest 10 cm z bin below the sensor."""
     r = np.hypot(points[:, 0], points[:, 1])
     z = points[(r > 3.0) & (r < 40.0) & (points[:, 2] < -0.5), 2]
@@ -289,8 +235,14 @@ def _agents_of(scenario: Path, stats: ImportStats) -> dict[int, Path]:
 
 
 def import_scenario(scenario: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
-                    stats: ImportStats | None = None) -> ImportStats:
-    """Convert one scenario folder into the bag ``out``; ValueError when nothing is usable."""
+                    stats: ImportStats | None = None, flavor: str = "opv2v",
+                    right_handed: bool = False) -> ImportStats:
+    """Convert one scenario folder into the bag ``out``; ValueError when nothing is usable.
+
+    ``flavor``: ``opv2v`` (also V2XSet) or ``v2v4real`` (see the module docstring).
+    """
+    if flavor not in ("opv2v", "v2v4real"):
+        raise ValueError(f"flavor must be 'opv2v' or 'v2v4real', got {flavor!r}")
     from v2x_ahd_ros.bag.writer import ScenarioWriter
 
     stats = stats if stats is not None else ImportStats()
@@ -328,7 +280,7 @@ def import_scenario(scenario: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
             stats.warn("missing_field", f"{ypath}: no 'lidar_pose'; frame skipped")
             return None
         try:
-            T = carla_pose_to_matrix(meta["lidar_pose"])
+            T = _pose_matrix(meta["lidar_pose"], right_handed)
         except ValueError as e:
             stats.warn("missing_field", f"{ypath}: lidar_pose: {e}; frame skipped")
             return None
@@ -337,7 +289,8 @@ def import_scenario(scenario: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
         except PcdError as e:
             stats.warn("bad_pcd", f"{e}; frame skipped")
             return None
-        pts[:, 1] *= -1.0          # CARLA sensor frame (y right) -> REP 103 (y left)
+        if not right_handed:
+            pts[:, 1] *= -1.0      # CARLA sensor frame (y right) -> REP 103 (y left)
         return pts, T, meta
 
     heights: dict[int, float] = {}
@@ -349,7 +302,7 @@ def import_scenario(scenario: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
             got = load(aid, pcd, ypath)
             cache[(f, aid)] = got
             if got is not None:
-                heights[aid] = _ground_height(got[0], 5.0 if aid < 0 else 1.8)
+                heights[aid] = sensor_height_from_ground(got[0], 5.0 if aid < 0 else 1.8)
         if len(heights) == len(agents):
             break
     infos = [AgentInfo(name=_agent_name(a), agent_type=AGENT_INFRASTRUCTURE if a < 0
@@ -378,7 +331,9 @@ def import_scenario(scenario: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
                 pts, T, meta = got
                 w.write_sweep(_agent_name(aid), stamp, pts, T)
                 n_ok += 1
-                b, ids, cls = vehicles_to_boxes(meta.get("vehicles"), str(ypath), stats)
+                b, ids, cls = vehicles_to_boxes(
+                    meta.get("vehicles"), str(ypath), stats, right_handed=right_handed,
+                    T_map_lidar=T if flavor == "v2v4real" else None, agent_id=aid)
                 for box, oid, c in zip(b, ids, cls, strict=False):
                     gt.setdefault(int(oid), (box, c))   # union, de-duplicated by id
             if n_ok == 0:
@@ -395,7 +350,8 @@ def import_scenario(scenario: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
 
 
 def import_root(root: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
-                force: bool = False) -> tuple[dict[str, ImportStats], dict[str, str]]:
+                force: bool = False, flavor: str = "opv2v", right_handed: bool = False
+                ) -> tuple[dict[str, ImportStats], dict[str, str]]:
     """Import every scenario folder under ``root`` (a split folder) or ``root`` itself."""
     root = Path(root)
     if not root.is_dir():
@@ -413,7 +369,8 @@ def import_root(root: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
             import shutil
             shutil.rmtree(dst)
         try:
-            done[sc.name] = import_scenario(sc, dst, frame_dt_ns=frame_dt_ns)
+            done[sc.name] = import_scenario(sc, dst, frame_dt_ns=frame_dt_ns, flavor=flavor,
+                                            right_handed=right_handed)
         except (ValueError, OSError) as e:
             failed[sc.name] = str(e)
             log.error("scenario %s failed: %s", sc, e)
@@ -424,14 +381,22 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="v2x-ahd-import-opv2v", description=__doc__.split("\n")[0])
     ap.add_argument("root", type=Path, help="a split folder (train/, test/...) or one scenario")
     ap.add_argument("--out", type=Path, required=True, help="folder for the bags (one each)")
-    ap.add_argument("--frame-dt-ms", type=float, default=50.0,
-                    help="time per frame number (OPV2V numbers frames at 20 Hz, saves every 2nd)")
+    ap.add_argument("--flavor", choices=("opv2v", "v2v4real"), default="opv2v",
+                    help="opv2v (also V2XSet; objects in the world) or v2v4real (objects in "
+                         "each agent's LiDAR frame, ass_id, obj_type)")
+    ap.add_argument("--right-handed", action="store_true",
+                    help="the folder is right-handed already: no CARLA mirror conversion")
+    ap.add_argument("--frame-dt-ms", type=float, default=None,
+                    help="time per frame number (default 50: OPV2V numbers frames at 20 Hz and "
+                         "saves every 2nd; 100 for v2v4real, 10 Hz)")
     ap.add_argument("--force", action="store_true", help="overwrite existing bags")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     try:
-        done, failed = import_root(a.root, a.out, frame_dt_ns=int(a.frame_dt_ms * 1e6),
-                                   force=a.force)
+        dt = a.frame_dt_ms if a.frame_dt_ms is not None else (
+            100.0 if a.flavor == "v2v4real" else 50.0)
+        done, failed = import_root(a.root, a.out, frame_dt_ns=int(dt * 1e6), force=a.force,
+                                   flavor=a.flavor, right_handed=a.right_handed)
     except ValueError as e:
         print(f"v2x-ahd-import-opv2v: error: {e}", file=sys.stderr)
         return 2
