@@ -102,8 +102,10 @@ def test_select_egos() -> None:
     assert select_egos(AGENTS, present, "first") == ["cav_0"]
     assert select_egos(AGENTS, ["rsu_0", "cav_1"], "first") == ["cav_1"]
     assert select_egos(AGENTS, present, ["rsu_0", "cav_9"]) == ["rsu_0"]
+    # roadside units as egos too (DataConfig.ego_agents "all"), in agent-list order
+    assert select_egos(AGENTS, present, "all") == ["cav_0", "rsu_0", "cav_1"]
     with pytest.raises(ValueError, match="egos must be"):
-        select_egos(AGENTS, present, "all")
+        select_egos(AGENTS, present, "everyone")
 
 
 @pytest.fixture(scope="module")

@@ -157,21 +157,44 @@ class FusionConfig:
 
 @dataclass(frozen=True)
 class AnchorConfig:
+    """Anchors per feature cell: every size x every rotation (size-major, see model/anchors.py).
+
+    ``size_lwh`` / ``z_center`` is the first size (car/van); ``extra_sizes`` adds more, each
+    (l, w, h, z_center), e.g. a truck/bus anchor. The default (no extra size) is the old
+    single-size layout, so old stored configs build the same head.
+    """
+
     size_lwh: tuple[float, float, float] = (3.9, 1.6, 1.56)
     z_center: float = -1.0
     rotations: tuple[float, ...] = (0.0, math.pi / 2)
     pos_iou: float = 0.6
     neg_iou: float = 0.45
+    extra_sizes: tuple[tuple[float, float, float, float], ...] = ()
 
     def __post_init__(self) -> None:
         if len(self.size_lwh) != 3 or min(self.size_lwh) <= 0:
             raise ConfigError(f"size_lwh: need three positive sizes, got {self.size_lwh}")
+        for i, size in enumerate(self.extra_sizes):
+            if len(size) != 4 or min(size[:3]) <= 0:
+                raise ConfigError(
+                    f"extra_sizes[{i}]: need (l, w, h, z_center) with positive sizes, got {size}")
         if not self.rotations:
             raise ConfigError("rotations: need at least one anchor rotation")
         if not 0.0 <= self.neg_iou <= self.pos_iou <= 1.0:
             raise ConfigError(
                 f"pos_iou: need 0 <= neg_iou ({self.neg_iou}) <= pos_iou ({self.pos_iou}) <= 1"
             )
+
+    @property
+    def sizes(self) -> tuple[tuple[float, float, float, float], ...]:
+        """Every anchor size as (l, w, h, z_center), the first one from size_lwh/z_center."""
+        first = (*(float(v) for v in self.size_lwh), float(self.z_center))
+        return (first, *(tuple(float(v) for v in s) for s in self.extra_sizes))
+
+    @property
+    def num_anchors(self) -> int:
+        """Anchors per feature cell."""
+        return len(self.sizes) * len(self.rotations)
 
 
 @dataclass(frozen=True)
@@ -183,6 +206,13 @@ class HeadConfig:
     max_detections: int = 100
     max_box_extent: float = 6.0
     dir_offset: float = math.pi / 4   # direction bins are [off, off+pi) and [off+pi, off+2pi)
+    # The ego vehicle's own footprint (l, w) in its sensor frame, centred at ``ego_footprint_xy``
+    # (box centre relative to the sensor, x forward): a vehicle ego's detection that covers it
+    # by more than ``ego_overlap`` of the smaller box is dropped (model/ego_footprint.py).
+    # (0, 0) = off, the old behaviour.
+    ego_footprint_lw: tuple[float, float] = (0.0, 0.0)
+    ego_footprint_xy: tuple[float, float] = (0.0, 0.0)
+    ego_overlap: float = 0.2
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.score_threshold < 1.0:
@@ -190,6 +220,15 @@ class HeadConfig:
         if not 0.0 < self.nms_iou <= 1.0:
             raise ConfigError(f"nms_iou: must lie in (0, 1], got {self.nms_iou}")
         _positive(self, ("pre_nms_top_k", "max_detections", "max_box_extent"))
+        if min(self.ego_footprint_lw) < 0:
+            raise ConfigError(
+                f"ego_footprint_lw: sizes must be >= 0 (0 = off), got {self.ego_footprint_lw}")
+        if not 0.0 < self.ego_overlap <= 1.0:
+            raise ConfigError(f"ego_overlap: must lie in (0, 1], got {self.ego_overlap}")
+
+    @property
+    def ego_footprint_on(self) -> bool:
+        return min(self.ego_footprint_lw) > 0
 
 
 @dataclass(frozen=True)
@@ -229,6 +268,9 @@ class TrainConfig:
     augment_flip: bool = True
     augment_rotation_deg: float = 45.0
     augment_scale: tuple[float, float] = (0.95, 1.05)
+    # Label a disk around the ego before rotating and crop to the grid after (train/augment.py):
+    # a large rotation then fills the grid with labelled points. False = the old grid-only crop.
+    augment_full_scene: bool = False
     amp: bool = True                # only takes effect on CUDA
     grad_clip: float = 10.0         # 0 = off
     teacher_checkpoint: str = ""    # teacher_mode "frozen": checkpoint whose teacher weights load
@@ -255,12 +297,17 @@ class TrainConfig:
 @dataclass(frozen=True)
 class DataConfig:
     comm_range: float = 70.0
-    ego_agents: str = "vehicles"    # "vehicles" (every connected vehicle takes a turn) | "first"
+    # "vehicles": every connected vehicle takes a turn as the ego; "all": every agent, roadside
+    # units included; "first": the first vehicle of the agent list.
+    ego_agents: str = "vehicles"
     max_agents: int = 5
+    # False: a vehicle ego's own vehicle (the GT box holding its sensor) is not in its GT
+    # (data/view.py). True is the old GT, with which the shipped checkpoint was trained.
+    keep_ego_box: bool = True
 
     def __post_init__(self) -> None:
         _positive(self, ("comm_range", "max_agents"))
-        _choice(self, "ego_agents", ("vehicles", "first"))
+        _choice(self, "ego_agents", ("vehicles", "all", "first"))
 
 
 @dataclass(frozen=True)

@@ -40,6 +40,9 @@ class CoopBatch:
     stamp_ns: list[int] = field(default_factory=list)
     ego: list[str] = field(default_factory=list)
     agents: list[list[str]] = field(default_factory=list)
+    gt_classes: list[list[str]] = field(default_factory=list)     # B x (K_b,) class names
+    dontcare_boxes: list[torch.Tensor] = field(default_factory=list)  # B x (D_b, 7) float32
+    ego_boxes: list[torch.Tensor] = field(default_factory=list)   # B x (0 or 1, 7) own vehicle
 
     @property
     def batch_size(self) -> int:
@@ -52,7 +55,10 @@ class CoopBatch:
             gt_boxes=[b.to(device) for b in self.gt_boxes],
             gt_ids=[i.to(device) for i in self.gt_ids],
             agent_types=self.agent_types.to(device), scenario=self.scenario,
-            stamp_ns=self.stamp_ns, ego=self.ego, agents=self.agents)
+            stamp_ns=self.stamp_ns, ego=self.ego, agents=self.agents,
+            gt_classes=self.gt_classes,
+            dontcare_boxes=[b.to(device) for b in self.dontcare_boxes],
+            ego_boxes=[b.to(device) for b in self.ego_boxes])
 
 
 def _with_index(parts: Sequence[np.ndarray]) -> torch.Tensor:
@@ -86,7 +92,14 @@ def collate(samples: Sequence[CoopSample | None]) -> CoopBatch:
         gt_ids=[torch.from_numpy(np.asarray(s.gt_ids, np.int64).reshape(-1)) for s in good],
         agent_types=torch.tensor([t for s in good for t in s.agent_types], dtype=torch.int64),
         scenario=[s.scenario for s in good], stamp_ns=[int(s.stamp_ns) for s in good],
-        ego=[s.ego for s in good], agents=[list(s.agents) for s in good])
+        ego=[s.ego for s in good], agents=[list(s.agents) for s in good],
+        gt_classes=[list(s.gt_classes) for s in good],
+        dontcare_boxes=[_boxes(s.dontcare_boxes) for s in good],
+        ego_boxes=[_boxes(s.ego_box) for s in good])
+
+
+def _boxes(b: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.asarray(b, np.float32).reshape(-1, 7))
 
 
 class CoopDataset(Dataset):
@@ -94,12 +107,16 @@ class CoopDataset(Dataset):
 
     ``index`` may be a FrameIndex or bag paths (indexed here with ``egos``). ``transform`` is an
     optional callable CoopSample -> CoopSample (augmentation), applied after reading.
+    ``label_radius`` > 0 labels boxes centred within that radius of the ego too (rotation
+    augmentation crops to the grid after rotating; ``train.augment.label_radius``);
+    ``keep_ego_box=False`` drops the ego's own vehicle from the GT (data/view.py).
     """
 
     def __init__(self, index: FrameIndex | Sequence[str | Path] | str | Path, grid: GridSpec,
                  comm_range: float = 70.0, max_agents: int = 5, egos: EgoSpec = "vehicles",
                  transform: Callable[[CoopSample], CoopSample] | None = None,
-                 max_open: int = 4, min_box_points: int = 0) -> None:
+                 max_open: int = 4, min_box_points: int = 0,
+                 label_radius: float = 0.0, keep_ego_box: bool = True) -> None:
         self.index = index if isinstance(index, FrameIndex) else FrameIndex.build(index, egos)
         self.grid = grid
         self.comm_range = float(comm_range)
@@ -107,6 +124,8 @@ class CoopDataset(Dataset):
         self.transform = transform
         self.max_open = max(1, int(max_open))
         self.min_box_points = int(min_box_points)
+        self.label_radius = float(label_radius)     # see build_sample / train/augment.py
+        self.keep_ego_box = bool(keep_ego_box)      # see data/view.py
         self._readers: OrderedDict[str, BagReader] = OrderedDict()
 
     def __len__(self) -> int:
@@ -130,7 +149,8 @@ class CoopDataset(Dataset):
         sample = None
         if frame is not None:
             sample = build_sample(frame, reader.agents, key.ego, self.grid, self.comm_range,
-                                  self.max_agents, reader.name, self.min_box_points)
+                                  self.max_agents, reader.name, self.min_box_points,
+                                  self.label_radius, self.keep_ego_box)
         if sample is None:
             log.warning("%s: stamp %d ego %s: frame unreadable now (it was indexed); item %d "
                         "yields None (collate drops it)", key.bag, key.stamp_ns, key.ego, i)

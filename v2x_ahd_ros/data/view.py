@@ -5,6 +5,20 @@ distance, at most ``max_agents``), each agent's own cloud in its own sensor fram
 the fused cloud of those agents in the ego frame (teacher input, early fusion), the GT boxes in the
 ego frame whose centre lies inside the grid's x/y range, and the transforms T_ego_agent.
 
+Ground truth of a sample (decided here, once, for training and evaluation alike):
+- vehicles (every class but ``NON_VEHICLE_CLASSES``: car, van, truck, bus, ...) are the targets,
+  with their class kept in ``gt_classes`` (the evaluator reports recall per class);
+- pedestrians and cyclists (``NON_VEHICLE_CLASSES``) are never targets; they go to
+  ``dontcare_boxes``: background for training, "don't care" for the evaluator (a detection on
+  one is neither a TP nor a FP);
+- a vehicle ego's own vehicle: the GT box that contains the ego sensor's BEV position (the
+  sensor sits on its vehicle) is ``ego_box`` (the scenes list every vehicle an agent sees, the
+  egos' own cars included). With ``keep_ego_box=False`` (``DataConfig.keep_ego_box``, false in
+  the v2 config) it is removed from the GT: never a target, never a TP for that ego. The
+  default True keeps the old GT, with which the shipped checkpoint was trained and measured.
+  The agent list carries no vehicle size, so this is the route to the footprint in recorded
+  data; a live node uses ``HeadConfig.ego_footprint_lw`` (model/ego_footprint.py).
+
 Sensor-height normalization (docs/architecture.md): an agent's points get
 ``z += sensor_height - grid.ref_sensor_height``; the fused cloud and the GT boxes, being in the
 ego frame, get the ego's shift. ``T_ego_agent`` are the true (unshifted) rigid transforms.
@@ -15,7 +29,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,12 +39,14 @@ from v2x_ahd_ros.bag.reader import BagReader, SceneFrame
 from v2x_ahd_ros.config import GridSpec
 from v2x_ahd_ros.geometry import inv_se3, points_in_boxes, transform_boxes
 
-__all__ = ["CoopSample", "EgoSpec", "FrameIndex", "FrameKey", "build_sample", "iter_samples",
-           "select_egos"]
+__all__ = ["NON_VEHICLE_CLASSES", "CoopSample", "EgoSpec", "FrameIndex", "FrameKey",
+           "build_sample", "ego_box_index", "iter_samples", "select_egos"]
 
 log = logging.getLogger(__name__)
 
-EgoSpec = str | Sequence[str]   # "vehicles" | "first" | explicit agent names
+EgoSpec = str | Sequence[str]   # "vehicles" | "all" | "first" | explicit agent names
+# Classes the model does not detect (never targets; "don't care" in evaluation).
+NON_VEHICLE_CLASSES = frozenset({"pedestrian", "cyclist"})
 
 
 @dataclass
@@ -45,34 +61,50 @@ class CoopSample:
     fused: np.ndarray                     # (M, 4) float32 ego frame, ego z-shift applied
     gt_boxes: np.ndarray                  # (K, 7) ego frame, z-shift applied, inside grid range
     gt_ids: np.ndarray                    # (K,) int64
+    gt_classes: list[str] = field(default_factory=list)   # (K,) class of each GT box
+    # (D, 7) pedestrians/cyclists in the ego frame (z-shift applied): never targets
+    dontcare_boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    # (1, 7) the ego's own vehicle (in gt_boxes unless keep_ego_box=False), (0, 7) if unknown
+    ego_box: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    # GT covers the grid and, when > 0, every box centred within this radius of the ego (set
+    # for rotation augmentation, which crops to the grid only after rotating; see augment.py)
+    label_radius: float = 0.0
 
 
 def select_egos(agents: Sequence[AgentInfo], present: Iterable[str], egos: EgoSpec) -> list[str]:
     """Egos for one frame among the agents ``present`` (with a sweep and a pose).
 
-    ``"vehicles"``: every present vehicle; ``"first"``: the first present vehicle of the agent
-    list (the first present agent when there is no vehicle); a list: those names, when present.
+    ``"vehicles"``: every present vehicle; ``"all"``: every present agent, roadside units
+    included; ``"first"``: the first present vehicle of the agent list (the first present agent
+    when there is no vehicle); a list: those names, when present.
     """
     present = set(present)
     order = [a for a in agents if a.name in present]
     if isinstance(egos, str):
         if egos == "vehicles":
             return [a.name for a in order if a.is_vehicle]
+        if egos == "all":
+            return [a.name for a in order]
         if egos == "first":
             veh = [a.name for a in order if a.is_vehicle]
             return veh[:1] if veh else [a.name for a in order[:1]]
-        raise ValueError(f"egos must be 'vehicles', 'first' or a list of agent names, got {egos!r}")
+        raise ValueError(
+            f"egos must be 'vehicles', 'all', 'first' or a list of agent names, got {egos!r}")
     return [n for n in egos if n in present]
 
 
 def build_sample(frame: SceneFrame, agents: Sequence[AgentInfo], ego: str, grid: GridSpec,
                  comm_range: float = 70.0, max_agents: int = 5, scenario: str = "",
-                 min_box_points: int = 0) -> CoopSample | None:
+                 min_box_points: int = 0, label_radius: float = 0.0,
+                 keep_ego_box: bool = True) -> CoopSample | None:
     """One CoopSample, or None when the ego has no pose in ``frame`` (a missing ego cloud
     becomes an empty one).
 
     The bag's GT already holds the objects hit by any agent. ``min_box_points`` > 0 further
     keeps only boxes with that many points of the fused cloud (of the agents in range) inside.
+    ``label_radius`` > 0 also keeps boxes centred within that distance of the ego, outside the
+    grid (for rotation augmentation; the augmenter crops to the grid after rotating).
+    ``keep_ego_box=False`` removes the ego's own vehicle from the GT (module docstring).
     """
     info = {a.name: a for a in agents}
     if ego not in frame.poses or ego not in info:
@@ -102,28 +134,62 @@ def build_sample(frame: SceneFrame, agents: Sequence[AgentInfo], ego: str, grid:
         fused_parts.append(f)
     fused = np.concatenate(fused_parts) if fused_parts else np.zeros((0, 4), np.float32)
     fused[:, 2] += ego_shift
-    boxes = frame.gt_boxes.reshape(-1, 7)
+    boxes = frame.gt_boxes.reshape(-1, 7).astype(np.float64)
     ids = frame.gt_ids.reshape(-1)
-    if boxes.shape[0]:
-        b = transform_boxes(inv_se3(T_map[0]), boxes.astype(np.float64))
-        b[:, 2] += float(ego_shift)
-        inside = ((b[:, 0] >= grid.x_range[0]) & (b[:, 0] < grid.x_range[1])
-                  & (b[:, 1] >= grid.y_range[0]) & (b[:, 1] < grid.y_range[1]))
-        boxes, ids = b[inside], ids[inside]
-        if min_box_points > 0 and boxes.shape[0]:
-            hit = points_in_boxes(fused, boxes) >= min_box_points
-            boxes, ids = boxes[hit], ids[hit]
-    else:
-        boxes = np.zeros((0, 7))
+    classes = np.asarray(list(frame.gt_classes) if frame.gt_classes is not None else [],
+                         dtype=object)
+    if classes.shape[0] != boxes.shape[0]:      # a reader without classes: all vehicles
+        classes = np.full(boxes.shape[0], "vehicle", dtype=object)
+    b = (transform_boxes(inv_se3(T_map[0]), boxes) if boxes.shape[0] else np.zeros((0, 7)))
+    b[:, 2] += float(ego_shift)
+    inside = ((b[:, 0] >= grid.x_range[0]) & (b[:, 0] < grid.x_range[1])
+              & (b[:, 1] >= grid.y_range[0]) & (b[:, 1] < grid.y_range[1]))
+    if label_radius > 0:
+        inside |= np.hypot(b[:, 0], b[:, 1]) <= label_radius
+    b, ids, classes = b[inside], ids[inside], classes[inside]
+    vehicle = ~np.isin(classes.astype(str), sorted(NON_VEHICLE_CLASSES))
+    dontcare = b[~vehicle]
+    b, ids, classes = b[vehicle], ids[vehicle], classes[vehicle]
+    ego_box = np.zeros((0, 7))
+    if info[ego].is_vehicle and b.shape[0]:
+        own = ego_box_index(b)
+        if own is not None:
+            ego_box = b[own:own + 1]
+            if not keep_ego_box:
+                rest = np.arange(b.shape[0]) != own
+                b, ids, classes = b[rest], ids[rest], classes[rest]
+    if min_box_points > 0 and b.shape[0]:
+        hit = points_in_boxes(fused, b) >= min_box_points
+        b, ids, classes = b[hit], ids[hit], classes[hit]
+    boxes = b
     return CoopSample(scenario=scenario, stamp_ns=int(frame.stamp_ns), ego=ego, agents=names,
                       agent_types=[int(info[n].agent_type) for n in names], clouds=clouds,
                       T_ego_agent=T_ego_agent, fused=fused, gt_boxes=boxes,
-                      gt_ids=ids.astype(np.int64))
+                      gt_ids=ids.astype(np.int64), gt_classes=[str(c) for c in classes],
+                      dontcare_boxes=dontcare, ego_box=ego_box, label_radius=float(label_radius))
+
+
+def ego_box_index(boxes: np.ndarray, xy: tuple[float, float] = (0.0, 0.0)) -> int | None:
+    """Index of the box (ego frame, (K, 7)) whose BEV footprint contains ``xy`` (the ego sensor,
+    i.e. the ego's own vehicle), the one with the nearest centre when several do; None if none.
+    """
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    if b.shape[0] == 0:
+        return None
+    dx, dy = xy[0] - b[:, 0], xy[1] - b[:, 1]
+    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
+    u, v = c * dx + s * dy, -s * dx + c * dy               # xy in each box's own frame
+    inside = (np.abs(u) <= b[:, 3] / 2) & (np.abs(v) <= b[:, 4] / 2)
+    if not inside.any():
+        return None
+    d = np.where(inside, np.hypot(dx, dy), np.inf)
+    return int(np.argmin(d))
 
 
 def iter_samples(bag_paths: Iterable[str | Path] | str | Path, grid: GridSpec,
                  comm_range: float = 70.0, egos: EgoSpec = "vehicles", max_agents: int = 5,
-                 *, strict: bool = False, min_box_points: int = 0) -> Iterator[CoopSample]:
+                 *, strict: bool = False, min_box_points: int = 0,
+                 label_radius: float = 0.0, keep_ego_box: bool = True) -> Iterator[CoopSample]:
     """Stream CoopSamples of every frame of every bag, one per chosen ego."""
     if isinstance(bag_paths, (str, Path)):
         bag_paths = [bag_paths]
@@ -135,7 +201,7 @@ def iter_samples(bag_paths: Iterable[str | Path] | str | Path, grid: GridSpec,
             present = [a for a in frame.clouds if a in frame.poses]
             for ego in select_egos(agents, present, egos):
                 s = build_sample(frame, agents, ego, grid, comm_range, max_agents, reader.name,
-                                 min_box_points)
+                                 min_box_points, label_radius, keep_ego_box)
                 if s is not None:
                     n += 1
                     yield s

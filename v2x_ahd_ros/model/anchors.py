@@ -1,7 +1,9 @@
-"""Anchors on the feature grid: ``len(rotations)`` boxes per cell (0 and 90 deg by default).
+"""Anchors on the feature grid: every size x every rotation per cell (``cfg.num_anchors``).
 
 Layout everywhere (head channels, targets, decoding): (H, W, A, 7) flattened row-major to
-(H * W * A, 7), boxes (x, y, z, l, w, h, yaw). Anchor centres are feature-cell centres.
+(H * W * A, 7), boxes (x, y, z, l, w, h, yaw), with A = sizes x rotations size-major (anchor
+a = size a // R, rotation a % R). One size is the old layout (A = R). Anchor centres are
+feature-cell centres.
 """
 
 from __future__ import annotations
@@ -20,12 +22,14 @@ def make_anchors(grid: GridSpec, stride: int, cfg: AnchorConfig,
     xs = grid.x_range[0] + (torch.arange(w, dtype=torch.float64) + 0.5) * dx
     ys = grid.y_range[0] + (torch.arange(h, dtype=torch.float64) + 0.5) * dy
     rot = torch.tensor(cfg.rotations, dtype=torch.float64)
-    a = rot.numel()
-    yy, xx, rr = torch.meshgrid(ys, xs, rot, indexing="ij")           # (H, W, A)
-    l, w_, h_ = cfg.size_lwh
-    out = torch.stack([
-        xx, yy, torch.full_like(xx, cfg.z_center),
-        torch.full_like(xx, l), torch.full_like(xx, w_), torch.full_like(xx, h_), rr,
+    sizes = torch.tensor(cfg.sizes, dtype=torch.float64)               # (S, 4) l, w, h, z
+    s, r = sizes.shape[0], rot.numel()
+    yy, xx = torch.meshgrid(ys, xs, indexing="ij")                     # (H, W)
+    per = torch.cat([sizes[:, None, [3, 0, 1, 2]].expand(s, r, 4),     # z, l, w, h
+                     rot[None, :, None].expand(s, r, 1)], dim=-1).reshape(s * r, 5)
+    out = torch.cat([
+        torch.stack([xx, yy], dim=-1)[:, :, None, :].expand(h, w, s * r, 2),
+        per[None, None].expand(h, w, s * r, 5),
     ], dim=-1)
-    assert out.shape == (h, w, a, 7)
-    return out.to(device=device, dtype=torch.float32)
+    assert out.shape == (h, w, cfg.num_anchors, 7)
+    return out.to(device=device, dtype=torch.float32).contiguous()

@@ -55,7 +55,7 @@ class V2XAHD(nn.Module):
                              f"{cfg.student.neck_stride}")
         self.compressor = Compressor(channels, cfg.compression)
         self.fusion = build_fusion(cfg.fusion, channels)
-        n_anchors = len(cfg.anchors.rotations)
+        n_anchors = cfg.anchors.num_anchors
         self.head = AnchorHead(self.fusion.out_channels, n_anchors, cfg.head)
         self.has_teacher = with_teacher
         if with_teacher:

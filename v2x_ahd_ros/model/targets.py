@@ -3,8 +3,9 @@
 Coding, anchor a = (xa, ya, za, la, wa, ha, ra), d = sqrt(la^2 + wa^2):
     (xg - xa) / d, (yg - ya) / d, (zg - za) / ha, log(lg / la), log(wg / wa), log(hg / ha), rg - ra
 Assignment: IoU of axis-aligned BEV boxes (each box replaced by the axis-aligned rectangle that
-encloses its rotated footprint); positive if IoU > pos_iou or if the anchor is a GT's best anchor,
-negative if IoU < neg_iou, otherwise ignored. Direction bins resolve the 180 deg ambiguity left
+encloses its rotated footprint); positive if IoU > pos_iou or if the anchor is forced to a GT as
+its best free anchor (every GT box gets one, see ``force_match``), negative if IoU < neg_iou,
+otherwise ignored. Direction bins resolve the 180 deg ambiguity left
 by the sine-difference yaw loss.
 """
 
@@ -94,9 +95,46 @@ def apply_direction(yaw: Tensor, dir_label: Tensor, dir_offset: float) -> Tensor
     return limit_period(out, 0.5, 2 * math.pi)
 
 
+def force_match(iou: Tensor) -> Tensor:
+    """(M,) GT index forced onto anchors (-1 = none) so that every GT keeps an anchor.
+
+    Each GT takes its best anchor(s) (all ties); an anchor that is the best of several GT goes
+    to the GT it overlaps most (lowest index on a tie) and the others take their next best
+    anchor not yet forced, round after round (one round unless GT share a best anchor). A GT
+    that overlaps no anchor at all (IoU 0 everywhere, e.g. centred off the grid) gets none.
+    The forced match overrides an IoU-threshold match, so no GT loses its only anchor to a
+    neighbour whose IoU with it is higher (the gap of taking the threshold match first).
+    """
+    m, k = iou.shape
+    forced = torch.full((m,), -1, dtype=torch.long, device=iou.device)
+    if k == 0 or m == 0:
+        return forced
+    free = torch.ones(m, dtype=torch.bool, device=iou.device)
+    todo = torch.ones(k, dtype=torch.bool, device=iou.device)
+    neg = iou.new_full((), -1.0)
+    for _ in range(k):      # rounds, each vectorized over anchors and GT; usually one
+        masked = torch.where(free[:, None] & todo[None, :], iou, neg)      # (M, K)
+        best = masked.max(dim=0).values                                    # (K,)
+        todo &= best > 0
+        if not bool(todo.any()):
+            break
+        cand = (masked == best[None]) & todo[None, :]                      # (M, K) ties kept
+        claimed = cand.any(dim=1)
+        winner = torch.where(cand, masked, neg).argmax(dim=1)              # first max per anchor
+        forced[claimed] = winner[claimed]
+        free &= ~claimed
+        got = torch.zeros(k, dtype=torch.bool, device=iou.device)
+        got[winner[claimed]] = True
+        todo &= ~got
+    return forced
+
+
 def assign_targets(anchors: Tensor, gt_boxes: list[Tensor], cfg: AnchorConfig,
                    dir_offset: float) -> Targets:
-    """Targets for flattened (M, 7) anchors and one (K_b, 7) GT tensor per sample."""
+    """Targets for flattened (M, 7) anchors and one (K_b, 7) GT tensor per sample.
+
+    Every GT box that overlaps any anchor gets at least one positive anchor (``force_match``).
+    """
     m = anchors.shape[0]
     anchor_bev = bev_enclosing(anchors)
     labels, regs, dirs = [], [], []
@@ -110,12 +148,9 @@ def assign_targets(anchors: Tensor, gt_boxes: list[Tensor], cfg: AnchorConfig,
             best_iou, best_gt = iou.max(dim=1)
             lab[(best_iou >= cfg.neg_iou) & (best_iou <= cfg.pos_iou)] = -1
             pos = best_iou > cfg.pos_iou
-            # Every GT keeps its best anchor(s), even when the IoU is below pos_iou.
-            gt_best = iou.max(dim=0).values                            # (K,)
-            forced = (iou == gt_best[None]) & (gt_best[None] > 0)       # (M, K)
-            has_forced = forced.any(dim=1)
-            forced_gt = torch.where(forced, iou.new_ones(()), iou.new_zeros(())).argmax(dim=1)
-            best_gt = torch.where(has_forced & ~pos, forced_gt, best_gt)
+            forced = force_match(iou)
+            has_forced = forced >= 0
+            best_gt = torch.where(has_forced, forced, best_gt)
             pos = pos | has_forced
             lab[pos] = 1
             matched = gt[best_gt[pos]]

@@ -11,10 +11,22 @@ its *own* frame and its pose becomes T' = G T G^-1. Then
 i.e. the fused cloud equals the per-agent clouds moved by the augmented poses, T' is still rigid
 (F and S conjugate a rigid motion into a rigid motion), and the ego's T stays the identity.
 
-Rotation and down-scaling would pull points from outside the labelled range (GT exists only
-inside the grid) into view without labels, teaching the model to suppress real objects; so all
-points whose ego-frame position lies outside the grid's x/y range are cropped before G is
-applied, with the same rule for the fused cloud and every agent's cloud.
+This is the whole scene (every agent's pose, every cloud, the GT) rotated about the ego sensor
+in a common (world-aligned) frame. Conjugating the poses, rather than rotating the poses alone,
+also rotates what each agent sees in its *own* frame, so every student encoder (ego, vehicles,
+roadside units) sees the new headings, not only the fused view.
+
+Rotation and down-scaling would pull points from outside the labelled range into view without
+labels, teaching the model to suppress real objects; so points whose ego-frame position lies
+outside the labelled region are cropped before G is applied, with the same rule for the fused
+cloud and every agent's cloud:
+- a sample built with ``label_radius`` = 0 is labelled inside the grid only: the crop is the
+  grid (for a large rotation of a 2:1 grid, part of the grid then stays empty);
+- ``TrainConfig.augment_full_scene`` (v2): the dataset labels every box centred within
+  ``label_radius(grid, cfg)`` of the ego (the grid's half-diagonal over the smallest scale), the
+  crop is that disk, and after G only GT centred in the grid is kept. Any rotation, the full
+  circle included, then fills the grid with labelled points.
+The don't-care boxes and the ego's own box move with G too.
 """
 
 from __future__ import annotations
@@ -60,6 +72,15 @@ def conjugate_poses(G: np.ndarray, T: np.ndarray) -> np.ndarray:
     u, _, vt = np.linalg.svd(out[:, :3, :3])
     out[:, :3, :3] = u @ vt
     return out
+
+
+def label_radius(grid: GridSpec, cfg: TrainConfig) -> float:
+    """Radius around the ego whose labels cover the grid after any rotation and scale of ``cfg``
+    (0 when ``cfg.augment_full_scene`` is off: the old grid-only labels)."""
+    if not cfg.augment_full_scene:
+        return 0.0
+    half_diag = math.hypot(max(abs(v) for v in grid.x_range), max(abs(v) for v in grid.y_range))
+    return half_diag / min(1.0, float(cfg.augment_scale[0]))
 
 
 def in_range_xy(xy: np.ndarray, grid: GridSpec) -> np.ndarray:
@@ -111,22 +132,40 @@ class Augmenter:
             return sample
         return self.apply(sample, *self.draw(self.rng_for(sample)))
 
+    def labelled(self, xy: np.ndarray, radius: float) -> np.ndarray:
+        """(N,) bool: ego-frame positions inside the labelled region of a sample."""
+        inside = in_range_xy(xy, self.grid)
+        if radius > 0:
+            inside |= np.hypot(xy[:, 0], xy[:, 1]) <= radius
+        return inside
+
     def apply(self, sample: Any, theta: float, flip: bool, scale: float) -> Any:
         G = similarity(theta, flip, scale)
         T = np.asarray(sample.T_ego_agent, dtype=np.float64)
+        radius = float(getattr(sample, "label_radius", 0.0))
         clouds = []
         for cloud, T_a in zip(sample.clouds, T, strict=True):
             ego_xy = cloud[:, :2].astype(np.float64) @ T_a[:2, :2].T + T_a[:2, 3]
-            clouds.append(transform_cloud(G, cloud[in_range_xy(ego_xy, self.grid)]))
-        fused = sample.fused[in_range_xy(sample.fused[:, :2], self.grid)]
-        gt = transform_gt(np.asarray(sample.gt_boxes), theta, flip, scale)
+            clouds.append(transform_cloud(G, cloud[self.labelled(ego_xy, radius)]))
+        fused = sample.fused[self.labelled(sample.fused[:, :2].astype(np.float64), radius)]
+        gt = transform_gt(np.asarray(sample.gt_boxes).reshape(-1, 7), theta, flip, scale)
         keep = in_range_xy(gt[:, :2], self.grid)
-        self.boxes_dropped += int((~keep).sum())
+        # Boxes labelled only for the rotation (outside the grid before it) are not "dropped".
+        was_in = in_range_xy(np.asarray(sample.gt_boxes).reshape(-1, 7)[:, :2], self.grid)
+        self.boxes_dropped += int((was_in & ~keep).sum())
         changes: dict[str, Any] = dict(
             clouds=clouds, fused=transform_cloud(G, fused),
             T_ego_agent=conjugate_poses(G, T).astype(np.asarray(sample.T_ego_agent).dtype),
-            gt_boxes=gt[keep],
+            gt_boxes=gt[keep], label_radius=0.0,
         )
         if getattr(sample, "gt_ids", None) is not None:
             changes["gt_ids"] = np.asarray(sample.gt_ids)[keep]
+        classes = getattr(sample, "gt_classes", None)
+        if classes is not None and len(classes) == len(keep):
+            changes["gt_classes"] = [c for c, k in zip(classes, keep, strict=True) if k]
+        for name in ("dontcare_boxes", "ego_box"):
+            if getattr(sample, name, None) is not None:
+                b = transform_gt(np.asarray(getattr(sample, name)).reshape(-1, 7), theta, flip,
+                                 scale)
+                changes[name] = b[in_range_xy(b[:, :2], self.grid)] if name != "ego_box" else b
         return dataclasses.replace(sample, **changes)

@@ -150,14 +150,19 @@ def unwrap(model: torch.nn.Module) -> V2XAHD:
 
 
 def make_dataset(cfg: Config, paths: Sequence[str | Path], transform: Any = None) -> Any:
+    """Dataset of ``cfg.data``'s egos; with an augmenting ``transform``, GT labelled over the
+    region the augmentation can rotate into the grid (``augment.label_radius``)."""
     from ..data.dataset import CoopDataset
+    from .augment import label_radius
 
     bags = expand_bags(paths)
     if not bags:
         raise FileNotFoundError(f"no rosbag2 directory (with metadata.yaml) under {list(paths)}")
+    radius = label_radius(cfg.grid, cfg.train) if transform is not None else 0.0
     return CoopDataset(bags, cfg.grid, comm_range=cfg.data.comm_range,
                        max_agents=cfg.data.max_agents, egos=cfg.data.ego_agents,
-                       transform=transform)
+                       transform=transform, label_radius=radius,
+                       keep_ego_box=cfg.data.keep_ego_box)
 
 
 def expand_bags(paths: Sequence[str | Path]) -> list[str]:
