@@ -3,11 +3,15 @@
 from .evaluator import (
     DEFAULT_THRESHOLDS,
     PEERS_GT_RANGE,
+    PROTOCOLS,
+    V2_GT_RANGE,
+    EvalProtocol,
     EvalReport,
     FrameResult,
     ThresholdResult,
     boxes_in_range_mask,
     evaluate,
+    protocol_frame,
     select_gt,
 )
 from .iou import box_corners_3d, box_corners_bev, paired_iou, pairwise_iou
@@ -15,8 +19,9 @@ from .nms import nms_rotated, nms_rotated_torch
 from .postprocess import postprocess, postprocess_indices
 
 __all__ = [
-    "DEFAULT_THRESHOLDS", "PEERS_GT_RANGE", "EvalReport", "FrameResult", "ThresholdResult",
-    "boxes_in_range_mask", "evaluate", "select_gt", "box_corners_3d", "box_corners_bev",
+    "DEFAULT_THRESHOLDS", "PEERS_GT_RANGE", "PROTOCOLS", "V2_GT_RANGE", "EvalProtocol",
+    "EvalReport", "FrameResult", "ThresholdResult", "boxes_in_range_mask", "evaluate",
+    "protocol_frame", "select_gt", "box_corners_3d", "box_corners_bev",
     "paired_iou", "pairwise_iou", "nms_rotated", "nms_rotated_torch", "postprocess",
     "postprocess_indices",
 ]
