@@ -120,7 +120,7 @@ def test_direction_classifier_is_trained_and_applied_at_decode() -> None:
     targets = model.targets([gt])
     assert int(targets.dir[0][targets.labels[0] == 1].min()) == 1
     loss = detection_loss(out, targets, cfg.loss)
-    assert float(loss["dir"]) > 0
+    assert float(loss["dir"].detach()) > 0
     loss["det"].backward()
     assert model.head.dir.weight.grad is not None and model.head.dir.weight.grad.abs().sum() > 0
     # decode: swapping the two direction logits turns every box by exactly pi
