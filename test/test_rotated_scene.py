@@ -34,7 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 BAGS = [ROOT / "bags" / "sample_test_000", ROOT / "bags" / "sample_train_000"]
 # The sample scenes have buses but no truck inside the compact grid: every sample also gets a
 # 4 m tall, 10 m truck and a 13 m bus at odd headings (height-normalized: ground at -1.8).
-EXTRA = np.array([[14.0, -9.0, 0.2, 10.0, 2.5, 4.0, 0.5], [-30.0, 12.0, -0.2, 13.0, 2.55, 3.2, 2.6]])
+EXTRA = np.array([[14.0, -9.0, 0.2, 10.0, 2.5, 4.0, 0.5],
+                  [-30.0, 12.0, -0.2, 13.0, 2.55, 3.2, 2.6]])
 
 
 def _oracle_head(model: V2XAHD, gt: np.ndarray) -> HeadOutput:
