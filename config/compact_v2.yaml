@@ -36,3 +36,4 @@ data:
 train:
   augment_rotation_deg: 180.0
   augment_full_scene: true
+  val_protocol: v2                   # validation AP counts trucks and buses

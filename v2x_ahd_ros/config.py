@@ -276,11 +276,15 @@ class TrainConfig:
     teacher_checkpoint: str = ""    # teacher_mode "frozen": checkpoint whose teacher weights load
     val_every: int = 1              # epochs between validations (the last epoch always validates)
     val_max_samples: int = 0        # 0 = the whole validation split
+    # GT protocol of the validation AP (eval/evaluator.py PROTOCOLS): "opencood" = the peers'
+    # range and filters (the old validation), "v2" = every vehicle class, pedestrians don't care
+    val_protocol: str = "opencood"
     log_every: int = 10             # iterations between TensorBoard scalars
 
     def __post_init__(self) -> None:
         _positive(self, ("epochs", "batch_size", "lr", "lr_step_epochs", "val_every", "log_every"))
         _choice(self, "teacher_mode", ("joint", "frozen"))
+        _choice(self, "val_protocol", ("opencood", "v2"))
         if not 0.0 < self.lr_gamma <= 1.0:
             raise ConfigError(f"lr_gamma: must lie in (0, 1], got {self.lr_gamma}")
         if self.augment_rotation_deg < 0 or self.augment_rotation_deg > 180:

@@ -93,9 +93,16 @@ def collate(samples: Sequence[CoopSample | None]) -> CoopBatch:
         agent_types=torch.tensor([t for s in good for t in s.agent_types], dtype=torch.int64),
         scenario=[s.scenario for s in good], stamp_ns=[int(s.stamp_ns) for s in good],
         ego=[s.ego for s in good], agents=[list(s.agents) for s in good],
-        gt_classes=[list(s.gt_classes) for s in good],
+        gt_classes=[_classes(s) for s in good],
         dontcare_boxes=[_boxes(s.dontcare_boxes) for s in good],
         ego_boxes=[_boxes(s.ego_box) for s in good])
+
+
+def _classes(s: CoopSample) -> list[str]:
+    """The sample's GT classes; a sample built without them (by hand) holds vehicles only."""
+    n = np.asarray(s.gt_boxes).reshape(-1, 7).shape[0]
+    classes = list(getattr(s, "gt_classes", None) or [])
+    return classes if len(classes) == n else ["vehicle"] * n
 
 
 def _boxes(b: np.ndarray) -> torch.Tensor:

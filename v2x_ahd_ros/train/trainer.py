@@ -187,17 +187,17 @@ def evenly_spaced(n: int, k: int) -> list[int]:
 @torch.no_grad()
 def validate(model: V2XAHD, dataset: Any, batch_size: int = 1, mode: str = "intermediate",
              progress: bool = False,
-             eval_range: Sequence[float] | None = None) -> dict[str, Any]:
+             eval_range: Sequence[float] | None = None,
+             protocol: str = "opencood") -> dict[str, Any]:
     """AP of ``mode`` detections on ``dataset`` with the evaluator (both sort modes).
 
-    Frames go through ``eval.cli.make_frame`` (GT de-duplicated by id and kept with all 8
-    corners inside ``eval_range``, default the peers' range; predictions with a BEV corner
-    outside it dropped), so the validation AP is the number ``v2x-ahd-eval`` reports.
+    Frames go through ``eval.evaluator.protocol_frame`` (GT de-duplicated by id and kept with
+    all 8 corners inside the protocol's range, or ``eval_range``; predictions with a BEV corner
+    outside it dropped), so the validation AP is the number ``v2x-ahd-eval`` reports with the
+    same protocol ("opencood": the peers' range, the old validation; "v2": every vehicle class,
+    pedestrians/cyclists don't care, per-class recall).
     """
-    from ..eval.cli import make_frame
-    from ..eval.evaluator import PEERS_GT_RANGE, evaluate
-
-    rng = PEERS_GT_RANGE if eval_range is None else tuple(eval_range)
+    from ..eval.evaluator import evaluate, protocol_frame
 
     was_training = model.training
     model.eval()
@@ -218,11 +218,16 @@ def validate(model: V2XAHD, dataset: Any, batch_size: int = 1, mode: str = "inte
         counter.unreadable_samples += missing
         dets = detect_batch(model, batch, mode)
         for b, d in enumerate(dets):
-            frames.append(make_frame(d.boxes.cpu().double().numpy(), d.scores.cpu().numpy(),
-                                     batch.gt_boxes[b].cpu().numpy(),
-                                     batch.gt_ids[b].cpu().numpy(), rng,
-                                     f"{batch.scenario[b]}:{batch.ego[b]}@{batch.stamp_ns[b]}"))
-    report = evaluate(frames)
+            frames.append(protocol_frame(
+                d.boxes.cpu().double().numpy(), d.scores.cpu().numpy(),
+                batch.gt_boxes[b].cpu().numpy(), protocol=protocol,
+                gt_classes=batch.gt_classes[b] if batch.gt_classes else None,
+                gt_ids=batch.gt_ids[b].cpu().numpy(),
+                dontcare_boxes=batch.dontcare_boxes[b].numpy() if batch.dontcare_boxes else None,
+                ego_box=batch.ego_boxes[b].numpy() if batch.ego_boxes else None,
+                eval_range=eval_range,
+                name=f"{batch.scenario[b]}:{batch.ego[b]}@{batch.stamp_ns[b]}"))
+    report = evaluate(frames, protocol=protocol)
     model.train(was_training)
     out = report.to_dict(curves=False)
     out["mode"] = mode
@@ -260,7 +265,7 @@ class Trainer:
         self.train_set = make_dataset(self.cfg, train_paths, transform=self.augmenter)
         self.val_set = None
         if val_paths:
-            self.val_set = make_dataset(self.cfg, val_paths)
+            self.val_set = make_dataset(self.cfg, val_paths)   # GT as evaluated: no label disk
             if tc.val_max_samples:
                 self.val_set = Subset(self.val_set, evenly_spaced(len(self.val_set),
                                                                   tc.val_max_samples))
@@ -484,7 +489,7 @@ class Trainer:
             if self.is_main and self.val_set is not None and (
                     last or (complete and self.epoch % self.cfg.train.val_every == 0)):
                 val = validate(unwrap(self.model), self.val_set, mode=self.val_mode,
-                               progress=self.progress)
+                               progress=self.progress, protocol=self.cfg.train.val_protocol)
                 epoch_stats["val"] = val
                 ap5 = val["ap"]["per_frame"]["0.5"]
                 if self.writer is not None:
