@@ -139,3 +139,25 @@ def test_bad_extra_anchor_sizes_are_refused(bad: list) -> None:
 
     with pytest.raises(ConfigError, match="anchors.extra_sizes"):
         config_from_dict({"anchors": {"extra_sizes": bad}})
+
+
+def test_v2_config_round_trips_through_a_checkpoint(tmp_path: Path) -> None:
+    from v2x_ahd_ros.config import config_from_dict
+    from v2x_ahd_ros.model.checkpoint import load_checkpoint, save_checkpoint
+
+    assert config_from_dict(V2.to_dict()) == V2
+    model = V2XAHD(V2, with_teacher=False)
+    save_checkpoint(tmp_path / "v2.pt", model, V2)
+    loaded, cfg, _ = load_checkpoint(tmp_path / "v2.pt")
+    assert cfg.anchors.sizes == V2.anchors.sizes and cfg.anchors.num_anchors == 8
+    assert loaded.head.reg.out_channels == 8 * 7
+    # an old stored config (no new keys) builds the old model: one size, two rotations
+    old = load_config(ROOT / "config" / "compact.yaml").to_dict()
+    for section, key in (("anchors", "extra_sizes"), ("head", "ego_footprint_lw"),
+                         ("data", "keep_ego_box"), ("train", "augment_full_scene"),
+                         ("train", "val_protocol")):
+        old[section].pop(key)
+    cfg_old = config_from_dict(old)
+    assert cfg_old.anchors.num_anchors == 2 and not cfg_old.head.ego_footprint_on
+    assert cfg_old.data.keep_ego_box and not cfg_old.train.augment_full_scene
+    assert cfg_old.data.ego_agents == "vehicles" and cfg_old.train.val_protocol == "opencood"

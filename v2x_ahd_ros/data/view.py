@@ -38,6 +38,7 @@ from v2x_ahd_ros.bag.layout import AgentInfo
 from v2x_ahd_ros.bag.reader import BagReader, SceneFrame
 from v2x_ahd_ros.config import GridSpec
 from v2x_ahd_ros.geometry import inv_se3, points_in_boxes, transform_boxes
+from v2x_ahd_ros.model.ego_footprint import ego_box_index
 
 __all__ = ["NON_VEHICLE_CLASSES", "CoopSample", "EgoSpec", "FrameIndex", "FrameKey",
            "build_sample", "ego_box_index", "iter_samples", "select_egos"]
@@ -168,22 +169,6 @@ def build_sample(frame: SceneFrame, agents: Sequence[AgentInfo], ego: str, grid:
                       gt_ids=ids.astype(np.int64), gt_classes=[str(c) for c in classes],
                       dontcare_boxes=dontcare, ego_box=ego_box, label_radius=float(label_radius))
 
-
-def ego_box_index(boxes: np.ndarray, xy: tuple[float, float] = (0.0, 0.0)) -> int | None:
-    """Index of the box (ego frame, (K, 7)) whose BEV footprint contains ``xy`` (the ego sensor,
-    i.e. the ego's own vehicle), the one with the nearest centre when several do; None if none.
-    """
-    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    if b.shape[0] == 0:
-        return None
-    dx, dy = xy[0] - b[:, 0], xy[1] - b[:, 1]
-    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
-    u, v = c * dx + s * dy, -s * dx + c * dy               # xy in each box's own frame
-    inside = (np.abs(u) <= b[:, 3] / 2) & (np.abs(v) <= b[:, 4] / 2)
-    if not inside.any():
-        return None
-    d = np.where(inside, np.hypot(dx, dy), np.inf)
-    return int(np.argmin(d))
 
 
 def iter_samples(bag_paths: Iterable[str | Path] | str | Path, grid: GridSpec,

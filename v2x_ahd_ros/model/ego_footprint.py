@@ -22,7 +22,8 @@ import numpy as np
 
 from ..eval.iou import box_corners_bev, candidate_pairs, convex_quad_intersection_area
 
-__all__ = ["cover_fraction", "footprint_box", "on_footprint", "split_on_footprint"]
+__all__ = ["cover_fraction", "ego_box_index", "footprint_box", "on_footprint",
+           "split_on_footprint"]
 
 
 def footprint_box(head_cfg: Any) -> np.ndarray | None:
@@ -68,3 +69,20 @@ def split_on_footprint(boxes: np.ndarray, footprint: np.ndarray | None,
     """(indices of the boxes kept, number dropped for lying on the footprint)."""
     hit = on_footprint(boxes, footprint, min_overlap)
     return np.nonzero(~hit)[0].astype(np.int64), int(hit.sum())
+
+
+def ego_box_index(boxes: np.ndarray, xy: tuple[float, float] = (0.0, 0.0)) -> int | None:
+    """Index of the box (ego frame, (K, 7)) whose BEV footprint contains ``xy`` (the ego sensor,
+    i.e. the ego's own vehicle), the one with the nearest centre when several do; None if none.
+    """
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    if b.shape[0] == 0:
+        return None
+    dx, dy = xy[0] - b[:, 0], xy[1] - b[:, 1]
+    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
+    u, v = c * dx + s * dy, -s * dx + c * dy               # xy in each box's own frame
+    inside = (np.abs(u) <= b[:, 3] / 2) & (np.abs(v) <= b[:, 4] / 2)
+    if not inside.any():
+        return None
+    d = np.where(inside, np.hypot(dx, dy), np.inf)
+    return int(np.argmin(d))
