@@ -61,18 +61,20 @@ class EvalProtocol:
     name: str
     eval_range: tuple[float, float, float, float, float, float]
     dontcare_non_vehicles: bool   # True: pedestrians/cyclists don't care; False: GT as given
+    ego_box_is_gt: bool           # False: a vehicle ego's own car is not in its GT (callers
+    #                               drop it: data.view keep_ego_box=False, eval.cli for bags)
     description: str
 
 
 PROTOCOLS = {
     "opencood": EvalProtocol(
-        "opencood", PEERS_GT_RANGE, False,
+        "opencood", PEERS_GT_RANGE, False, True,
         "the peers' range [-140, -40, -3, 140, 40, 1] and filters (GT as given, every class), "
         "for comparison with published numbers; trucks/buses taller than ~2.8 m drop out"),
     "v2": EvalProtocol(
-        "v2", V2_GT_RANGE, True,
+        "v2", V2_GT_RANGE, True, False,
         "every vehicle class (car, van, truck, bus) in [-140, -40, -3, 140, 40, 3]; "
-        "pedestrians and cyclists are don't care"),
+        "pedestrians and cyclists are don't care; the ego's own car is not GT"),
 }
 _CHUNK_ELEMENTS = 4_000_000     # padded (frames x preds x gts) cells per chunk
 
