@@ -25,9 +25,9 @@ import torch
 from v2x_ahd_ros.config import Config, load_config
 from v2x_ahd_ros.data.view import iter_samples
 from v2x_ahd_ros.eval.evaluator import evaluate, protocol_frame
-from v2x_ahd_ros.eval.postprocess import postprocess
 from v2x_ahd_ros.model.detector import V2XAHD
 from v2x_ahd_ros.model.head import HeadOutput
+from v2x_ahd_ros.model.postprocess import postprocess
 from v2x_ahd_ros.train.augment import Augmenter, label_radius
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -8,9 +8,13 @@ Two inputs:
                          runs the model through the training view (``data/view.py``) and
                          ``model/inference.py: predict_samples``.
 Both compare in the height-normalized ego frame of the grid (z + sensor_height - ref height,
-as the training view), select GT with all 8 corners inside ``--eval-range`` (default the peers'
-[-140, -40, -3, 140, 40, 1]) and drop predictions whose BEV corners leave its x/y range (the
-peers' post-processing range filter). Outputs: a table on stdout (both AP variants, labelled),
+as the training view), select GT with all 8 corners inside the range of ``--protocol`` (or
+``--eval-range``) and drop predictions whose BEV corners leave its x/y range (the peers'
+post-processing range filter). ``--protocol v2`` (default): every vehicle class (trucks and
+buses up to 4 m tall: z up to +3), pedestrians/cyclists don't care, a vehicle ego's own car is
+not GT; recall per class is printed. ``--protocol opencood``: the peers' range
+[-140, -40, -3, 140, 40, 1] and filters as before, for comparison with published numbers.
+ Outputs: a table on stdout (both AP variants, labelled),
 ``--out-json`` and PR curves in ``--out-dir``.
 """
 
@@ -32,11 +36,11 @@ from ..strategy import available_strategies
 from .ap import SORT_MODES
 from .evaluator import (
     DEFAULT_THRESHOLDS,
-    PEERS_GT_RANGE,
+    PROTOCOLS,
     EvalReport,
     FrameResult,
     evaluate,
-    select_gt,
+    protocol_frame,
 )
 
 log = logging.getLogger("v2x_ahd_eval")
@@ -57,25 +61,30 @@ def _pred_in_range(boxes: np.ndarray, eval_range: Sequence[float]) -> np.ndarray
 
 
 def make_frame(pred_boxes: np.ndarray, pred_scores: np.ndarray, gt_boxes: np.ndarray,
-               gt_ids: np.ndarray | None, eval_range: Sequence[float], name: str) -> FrameResult:
-    """One FrameResult with the peers' GT selection and prediction range filter applied."""
-    pb = np.asarray(pred_boxes, dtype=np.float64).reshape(-1, 7)
-    ps = np.asarray(pred_scores).reshape(-1)        # dtype kept: the tie order depends on it
-    keep = _pred_in_range(pb, eval_range)
-    gt, _ = select_gt(gt_boxes, eval_range, ids=gt_ids)
-    return FrameResult(pb[keep], ps[keep], gt, name=name)
+               gt_ids: np.ndarray | None, eval_range: Sequence[float] | None, name: str, *,
+               protocol: str = "opencood", gt_classes: Sequence[str] | None = None,
+               dontcare_boxes: np.ndarray | None = None,
+               ego_box: np.ndarray | None = None) -> FrameResult:
+    """One FrameResult with a protocol's GT selection and the prediction range filter applied
+    (``eval.evaluator.protocol_frame``; ``eval_range`` None = the protocol's)."""
+    return protocol_frame(pred_boxes, pred_scores, gt_boxes, protocol=protocol,
+                          gt_classes=gt_classes, gt_ids=gt_ids, dontcare_boxes=dontcare_boxes,
+                          ego_box=ego_box, eval_range=eval_range, name=name)
 
 
 # -- (a) recorded detections -----------------------------------------------------------------
 
 
-def detection_bag_frames(path: str | Path, egos: Sequence[str] | None, eval_range: Sequence[float],
-                         ref_sensor_height: float, strict: bool = False) -> Iterator[FrameResult]:
+def detection_bag_frames(path: str | Path, egos: Sequence[str] | None,
+                         eval_range: Sequence[float] | None, ref_sensor_height: float,
+                         strict: bool = False, *,
+                         protocol: str = "opencood") -> Iterator[FrameResult]:
     """FrameResults of a recorded detection bag, one per detection message."""
     from ..bag.detections import detections_to_boxes
     from ..bag.layout import GT_TOPIC, detections_topic, sensor_frame, stamp_to_ns
     from ..bag.reader import BagReader
     from ..geometry import inv_se3, pose_to_matrix, transform_boxes
+    from ..model.ego_footprint import ego_box_index
 
     reader = BagReader(path, strict=strict)
     agents = {a.name: a for a in reader.agents}
@@ -86,7 +95,7 @@ def detection_bag_frames(path: str | Path, egos: Sequence[str] | None, eval_rang
                              f"{sorted(agents)}")
     det_topics = {detections_topic(n): n for n in names}
     pose_topics = {agents[n].pose_topic: n for n in names}
-    gt: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    gt: dict[int, tuple[np.ndarray, np.ndarray, list[str]]] = {}
     poses: dict[tuple[str, int], np.ndarray] = {}
     dets: list[tuple[str, int, Any]] = []
     # One pass; only boxes and poses are kept (a few KB per frame), clouds are never decoded.
@@ -100,7 +109,7 @@ def detection_bag_frames(path: str | Path, egos: Sequence[str] | None, eval_rang
         if m.topic == GT_TOPIC:
             ds = detections_to_boxes(msg)
             ids = np.array([int(i) if str(i).lstrip("-").isdigit() else -1 for i in ds.ids])
-            gt[stamp] = (ds.boxes, ids)
+            gt[stamp] = (ds.boxes, ids, list(ds.classes))
         elif m.topic in pose_topics:
             poses[(pose_topics[m.topic], stamp)] = pose_to_matrix(msg.pose)
         else:
@@ -126,14 +135,20 @@ def detection_bag_frames(path: str | Path, egos: Sequence[str] | None, eval_rang
             continue
         T_ego_map = inv_se3(poses[(ego, stamp)])
         shift = agents[ego].sensor_height - ref_sensor_height
-        gboxes, gids = gt[stamp]
+        gboxes, gids, gcls = gt[stamp]
         g = transform_boxes(T_ego_map, gboxes) if len(gboxes) else np.zeros((0, 7))
         p = ds.boxes.copy()
         if frame_id == "map" and len(p):
             p = transform_boxes(T_ego_map, p)
         g[:, 2] += shift
         p[:, 2] += shift
-        yield make_frame(p, ds.scores, g, gids, eval_range, f"{ego}@{stamp}")
+        own = ego_box_index(g) if agents[ego].is_vehicle else None    # the ego's own car
+        ego_box = None if own is None else g[own:own + 1]
+        if own is not None and not PROTOCOLS[protocol].ego_box_is_gt:
+            rest = np.arange(len(g)) != own
+            g, gids, gcls = g[rest], gids[rest], [c for c, k in zip(gcls, rest, strict=True) if k]
+        yield make_frame(p, ds.scores, g, gids, eval_range, f"{ego}@{stamp}", protocol=protocol,
+                         gt_classes=gcls, ego_box=ego_box)
     if missing:
         log.warning("%s: %d detection message(s) without GT/pose at their stamp", path, missing)
     n_gt_only = len(set(gt) - {s for _, s, _ in dets})
@@ -148,7 +163,8 @@ def detection_bag_frames(path: str | Path, egos: Sequence[str] | None, eval_rang
 def checkpoint_frames(checkpoint: str | Path, bags: Sequence[str | Path],
                       eval_range: Sequence[float], fusion_mode: str = "intermediate",
                       egos: Any = "vehicles", device: str = "cpu",
-                      max_frames: int | None = None) -> Iterator[FrameResult]:
+                      max_frames: int | None = None, *,
+                      protocol: str = "opencood") -> Iterator[FrameResult]:
     """FrameResults of a model run through the training view on ``bags``."""
     import torch
 
@@ -159,13 +175,16 @@ def checkpoint_frames(checkpoint: str | Path, bags: Sequence[str | Path],
     torch.set_num_threads(min(2, torch.get_num_threads()))
     model, cfg, _ = load_checkpoint(checkpoint, map_location=device)
     samples = iter_samples([str(b) for b in bags], cfg.grid, cfg.data.comm_range, egos,
-                           cfg.data.max_agents)
+                           cfg.data.max_agents,
+                           keep_ego_box=PROTOCOLS[protocol].ego_box_is_gt)
     # Cut the samples, not the detections: no model run for a sample that is not scored.
     samples = itertools.islice(samples, max_frames)
     for sample, det in predict_samples(model, samples, fusion_mode, device):
         yield make_frame(det.boxes.detach().cpu().double().numpy(),
                          det.scores.detach().cpu().numpy(), sample.gt_boxes, sample.gt_ids,
-                         eval_range, f"{sample.scenario}:{sample.ego}@{sample.stamp_ns}")
+                         eval_range, f"{sample.scenario}:{sample.ego}@{sample.stamp_ns}",
+                         protocol=protocol, gt_classes=sample.gt_classes,
+                         dontcare_boxes=sample.dontcare_boxes, ego_box=sample.ego_box)
 
 
 # -- outputs ---------------------------------------------------------------------------------
@@ -219,10 +238,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--corner-precision", choices=("float32", "float64"), default="float32",
                    help="float32: the corners the reference compares (OpenCOOD builds them from "
                         "float32 tensors); float64: exact corners")
-    p.add_argument("--eval-range", type=float, nargs=6, default=list(PEERS_GT_RANGE),
+    p.add_argument("--protocol", choices=tuple(PROTOCOLS), default="v2",
+                   help="; ".join(f"{k}: {v.description}" for k, v in PROTOCOLS.items()))
+    p.add_argument("--eval-range", type=float, nargs=6, default=None,
                    metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                    help="GT kept with all 8 corners inside; predictions with BEV corners inside "
-                        "(default: the peers' -140 -40 -3 140 40 1)")
+                        "(default: the protocol's; opencood: the peers' -140 -40 -3 140 40 1)")
     p.add_argument("--ref-sensor-height", type=float, default=None,
                    help="grid reference sensor height for --detections-bag (default GridSpec's)")
     p.add_argument("--max-frames", type=int, default=None, help="stop after N samples")
@@ -243,18 +264,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             ref_h = (args.ref_sensor_height if args.ref_sensor_height is not None
                      else GridSpec().ref_sensor_height)
             frames = detection_bag_frames(args.detections_bag, args.ego, args.eval_range, ref_h,
-                                          args.strict)
+                                          args.strict, protocol=args.protocol)
             source = {"detections_bag": str(args.detections_bag)}
         else:
             if not args.bags:
                 raise EvalInputError("--checkpoint needs --bags BAG [BAG ...]")
             frames = checkpoint_frames(args.checkpoint, args.bags, args.eval_range,
                                        args.fusion_mode, args.ego or "vehicles", args.device,
-                                       args.max_frames)
+                                       args.max_frames, protocol=args.protocol)
             source = {"checkpoint": str(args.checkpoint), "bags": [str(b) for b in args.bags],
                       "fusion_mode": args.fusion_mode}
         report = evaluate(frames, args.iou_thresholds, args.iou_mode,
-                          corner_precision=args.corner_precision)
+                          corner_precision=args.corner_precision, protocol=args.protocol)
     except (EvalInputError, FileNotFoundError, ValueError) as e:
         print(f"v2x-ahd-eval: error: {e}", file=sys.stderr)
         return 2
@@ -265,7 +286,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.out_json:
         d = report.to_dict()
         d["source"] = source
-        d["eval_range"] = list(args.eval_range)
+        d["eval_range"] = list(args.eval_range if args.eval_range is not None
+                               else PROTOCOLS[args.protocol].eval_range)
         args.out_json.parent.mkdir(parents=True, exist_ok=True)
         args.out_json.write_text(json.dumps(d, indent=1))
         print(f"wrote {args.out_json}")

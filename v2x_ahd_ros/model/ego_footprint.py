@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ..eval.iou import box_corners_bev, candidate_pairs, convex_quad_intersection_area
+from .iou import box_corners_bev, candidate_pairs, convex_quad_intersection_area
 
 __all__ = ["cover_fraction", "ego_box_index", "footprint_box", "on_footprint",
            "split_on_footprint"]

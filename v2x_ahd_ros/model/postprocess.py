@@ -8,6 +8,10 @@ dtype). Steps, in the peers' order:
 2. sanity: footprint extent <= ``cfg.max_box_extent`` (peers: the x and y extent of the rotated
    corners; ``extent_mode="lw"`` tests l and w instead) and the whole box inside the grid's z
    range (bottom >= z_min, top <= z_max);
+   ego footprint: with ``cfg.ego_footprint_lw`` set and ``ego_vehicle`` (the default), a box
+   covering more than ``cfg.ego_overlap`` of the ego's own vehicle (or of itself) is dropped,
+   before NMS so that it suppresses no neighbour, and counted in ``stats["on_ego_footprint"]``
+   (``model/ego_footprint.py``);
 3. exact rotated BEV NMS at ``cfg.nms_iou`` on the ``cfg.pre_nms_top_k`` best (``nms.py``);
 4. keep boxes whose 4 BEV corners lie inside the x/y range (bounds inclusive; default the grid's
    x_range/y_range, or ``limit_range`` = [x_min, y_min, z_min, x_max, y_max, z_max]);
@@ -22,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..config import GridSpec, HeadConfig
+from .ego_footprint import footprint_box, on_footprint
 from .iou import _half_extents, box_corners_bev
 from .nms import nms_rotated
 
@@ -34,8 +39,14 @@ def postprocess_indices(
     *,
     limit_range: Sequence[float] | None = None,
     extent_mode: str = "peers",
+    ego_vehicle: bool = True,
+    stats: dict[str, int] | None = None,
 ) -> np.ndarray:
-    """Indices (int64, descending score) of the boxes that survive post-processing."""
+    """Indices (int64, descending score) of the boxes that survive post-processing.
+
+    ``ego_vehicle=False`` (a roadside unit's frame) skips the ego-footprint filter; ``stats``
+    (optional) gets ``on_ego_footprint`` += the boxes dropped for lying on it.
+    """
     b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     s = np.asarray(scores).reshape(-1)
     if s.shape[0] != b.shape[0]:
@@ -51,6 +62,13 @@ def postprocess_indices(
     keep &= np.all(ext <= cfg.max_box_extent, axis=1)
     z0, z1 = grid.z_range
     keep &= (b[:, 2] - b[:, 5] / 2 >= z0) & (b[:, 2] + b[:, 5] / 2 <= z1)
+    footprint = footprint_box(cfg) if ego_vehicle else None
+    if footprint is not None and keep.any():
+        on_ego = np.zeros_like(keep)
+        on_ego[keep] = on_footprint(b[keep], footprint, cfg.ego_overlap)
+        keep &= ~on_ego
+        if stats is not None:
+            stats["on_ego_footprint"] = stats.get("on_ego_footprint", 0) + int(on_ego.sum())
     idx = np.nonzero(keep)[0]
     idx = idx[nms_rotated(b[idx], s[idx], cfg.nms_iou, cfg.pre_nms_top_k)]
     if limit_range is None:
@@ -74,6 +92,8 @@ def postprocess(
     *,
     limit_range: Sequence[float] | None = None,
     extent_mode: str = "peers",
+    ego_vehicle: bool = True,
+    stats: dict[str, int] | None = None,
 ) -> tuple[Any, Any]:
     """Filtered (boxes, scores), descending score; numpy in -> numpy out, torch in -> torch out."""
     if hasattr(boxes, "detach"):    # torch tensor: run on CPU numpy copies, index the originals
@@ -82,9 +102,10 @@ def postprocess(
         idx = postprocess_indices(
             boxes.detach().to("cpu", torch.float64).numpy(), scores.detach().to("cpu").numpy(),
             cfg, grid, limit_range=limit_range, extent_mode=extent_mode,
+            ego_vehicle=ego_vehicle, stats=stats,
         )
         sel = torch.from_numpy(idx).to(boxes.device)
         return boxes[sel], scores[sel]
     idx = postprocess_indices(boxes, scores, cfg, grid, limit_range=limit_range,
-                              extent_mode=extent_mode)
+                              extent_mode=extent_mode, ego_vehicle=ego_vehicle, stats=stats)
     return np.asarray(boxes)[idx].reshape(-1, 7), np.asarray(scores).reshape(-1)[idx]
