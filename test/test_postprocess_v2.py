@@ -54,3 +54,26 @@ def test_eval_cli_protocol_flag_prints_recall_per_class(protocol: str, capsys) -
     # the sample's buses (3.2 m tall) are ground truth in v2 only
     assert ("recall bus" in out) == (protocol == "v2")
     assert "predictions on the ego's own vehicle" in out
+
+
+def test_model_predict_drops_the_ego_car_for_vehicle_egos_only() -> None:
+    import torch
+
+    from v2x_ahd_ros.model.detector import V2XAHD
+    from v2x_ahd_ros.model.head import HeadOutput
+
+    model = V2XAHD(V2, with_teacher=False)
+    gt = torch.tensor(BOXES[:2], dtype=torch.float32)           # the ego's car + its neighbour
+    t = model.targets([gt])
+    h, w = V2.feature_hw
+    a = V2.anchors.num_anchors
+    cls = ((t.labels[0] == 1).float() * 40 - 20).view(1, h, w, a).permute(0, 3, 1, 2)
+    reg = t.reg[0].view(1, h, w, a * 7).permute(0, 3, 1, 2)
+    dr = torch.nn.functional.one_hot(t.dir[0], 2).float().view(1, h, w, a * 2) * 10
+    head = HeadOutput(cls.contiguous(), reg.contiguous(), dr.permute(0, 3, 1, 2).contiguous())
+    stats: dict[str, int] = {}
+    car = model.predict(head, stats=stats)[0]
+    assert len(car) == 1 and abs(float(car.boxes[0, 1]) - 2.4) < 1e-3
+    assert stats["on_ego_footprint"] >= 1
+    rsu = model.predict(head, ego_vehicle=[False])[0]
+    assert len(rsu) == 2

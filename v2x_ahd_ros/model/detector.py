@@ -192,8 +192,13 @@ class V2XAHD(nn.Module):
         return boxes, torch.sigmoid(cls.float())
 
     @torch.no_grad()
-    def predict(self, head_out: HeadOutput) -> list[Detections]:
-        """Decode + post-process (score filter, extent filter, rotated NMS) per sample."""
+    def predict(self, head_out: HeadOutput, ego_vehicle: Any = None,
+                stats: dict[str, int] | None = None) -> list[Detections]:
+        """Decode + post-process (score filter, extent filter, rotated NMS) per sample.
+
+        ``ego_vehicle`` (one bool per sample; None = all vehicles): False for a roadside-unit
+        ego skips the ego-footprint filter; ``stats["on_ego_footprint"]`` counts its drops.
+        """
         boxes, scores = self.decode(head_out)
         out = []
         for b in range(boxes.shape[0]):
@@ -201,7 +206,9 @@ class V2XAHD(nn.Module):
             if not bool(keep.any()):
                 out.append(empty_detections(boxes.device))
                 continue
-            bx, sc = postprocess(boxes[b][keep], scores[b][keep], self.cfg.head, self.grid)
+            veh = True if ego_vehicle is None else bool(ego_vehicle[b])
+            bx, sc = postprocess(boxes[b][keep], scores[b][keep], self.cfg.head, self.grid,
+                                 ego_vehicle=veh, stats=stats)
             out.append(Detections(torch.as_tensor(bx, dtype=torch.float32),
                                   torch.as_tensor(sc, dtype=torch.float32)))
         return out
