@@ -14,8 +14,8 @@ post-processing range filter). ``--protocol v2`` (default): every vehicle class 
 buses up to 4 m tall: z up to +3), pedestrians/cyclists don't care, a vehicle ego's own car is
 not GT; recall per class is printed. ``--protocol opencood``: the peers' range
 [-140, -40, -3, 140, 40, 1] and filters as before, for comparison with published numbers.
- Outputs: a table on stdout (both AP variants, labelled),
-``--out-json`` and PR curves in ``--out-dir``.
+Outputs: a table on stdout (both AP variants and recall per class, labelled), ``--out-json``
+and PR curves in ``--out-dir``.
 """
 
 from __future__ import annotations
@@ -31,7 +31,6 @@ from typing import Any
 
 import numpy as np
 
-from ..model.iou import box_corners_bev
 from ..strategy import available_strategies
 from .ap import SORT_MODES
 from .evaluator import (
@@ -48,16 +47,6 @@ log = logging.getLogger("v2x_ahd_eval")
 
 class EvalInputError(RuntimeError):
     """A bag or checkpoint cannot be evaluated; the message names file, topic and stamp."""
-
-
-def _pred_in_range(boxes: np.ndarray, eval_range: Sequence[float]) -> np.ndarray:
-    """(N,) bool: all 4 BEV corners inside the x/y part of the range (bounds inclusive)."""
-    if len(boxes) == 0:
-        return np.zeros(0, dtype=bool)
-    c = box_corners_bev(boxes)
-    lo = np.array([eval_range[0], eval_range[1]])
-    hi = np.array([eval_range[3], eval_range[4]])
-    return np.all((c >= lo) & (c <= hi), axis=(1, 2))
 
 
 def make_frame(pred_boxes: np.ndarray, pred_scores: np.ndarray, gt_boxes: np.ndarray,
