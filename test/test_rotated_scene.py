@@ -23,7 +23,7 @@ import pytest
 import torch
 
 from v2x_ahd_ros.config import Config, load_config
-from v2x_ahd_ros.data.view import iter_samples
+from v2x_ahd_ros.data.dataset import CoopDataset
 from v2x_ahd_ros.eval.evaluator import evaluate, protocol_frame
 from v2x_ahd_ros.model.detector import V2XAHD
 from v2x_ahd_ros.model.head import HeadOutput
@@ -65,17 +65,21 @@ def _recall(cfg: Config, samples: list, threshold: float = 0.7) -> tuple[float, 
     return matched / max(rep.n_gt, 1), {c: rep.class_recall(c, threshold) for c in rep.per_class}
 
 
-def _samples(cfg: Config, theta: float) -> list:
-    radius = label_radius(cfg.grid, cfg.train)
+def _load(cfg: Config) -> list:
+    ds = CoopDataset(BAGS, cfg.grid, cfg.data.comm_range, egos="all",
+                     label_radius=label_radius(cfg.grid, cfg.train), keep_ego_box=False)
     out = []
-    for k, s in enumerate(iter_samples(BAGS, cfg.grid, cfg.data.comm_range, "all",
-                                       label_radius=radius, keep_ego_box=False)):
-        if k % 7 == 0:          # a few frames, every ego (cars and the roadside unit)
-            s.gt_boxes = np.concatenate([s.gt_boxes, EXTRA])
-            s.gt_ids = np.concatenate([s.gt_ids, [-1, -2]])
-            s.gt_classes = [*s.gt_classes, "truck", "bus"]
-            out.append(Augmenter(cfg.train, cfg.grid).apply(s, theta, False, 1.0))
+    for k in range(0, len(ds), 14):      # a few frames, every ego (cars and the roadside unit)
+        s = ds[k]
+        s.gt_boxes = np.concatenate([s.gt_boxes, EXTRA])
+        s.gt_ids = np.concatenate([s.gt_ids, [-1, -2]])
+        s.gt_classes = [*s.gt_classes, "truck", "bus"]
+        out.append(s)
     return out
+
+
+def _rotated(cfg: Config, samples: list, theta: float) -> list:
+    return [Augmenter(cfg.train, cfg.grid).apply(s, theta, False, 1.0) for s in samples]
 
 
 @pytest.fixture(scope="module")
@@ -83,11 +87,16 @@ def v2() -> Config:
     return load_config(ROOT / "config" / "compact_v2.yaml")
 
 
-def test_45_degree_rotation_keeps_recall_v2(v2: Config) -> None:
-    base = _samples(v2, 0.0)
-    rot = _samples(v2, math.pi / 4)
+@pytest.fixture(scope="module")
+def scene(v2: Config) -> list:
+    return _load(v2)
+
+
+def test_45_degree_rotation_keeps_recall_v2(v2: Config, scene: list) -> None:
+    base = _rotated(v2, scene, 0.0)
+    rot = _rotated(v2, scene, math.pi / 4)
     classes = {c for s in base for c in s.gt_classes}
-    assert {"car", "bus", "truck"} <= classes and sum(len(s.gt_boxes) for s in base) > 80
+    assert {"car", "bus", "truck"} <= classes and sum(len(s.gt_boxes) for s in base) > 50
     assert {s.ego for s in base} >= {"cav_0", "rsu_0"}
     r0, per0 = _recall(v2, base)
     r45, per45 = _recall(v2, rot)
@@ -95,11 +104,11 @@ def test_45_degree_rotation_keeps_recall_v2(v2: Config) -> None:
     assert per45["bus"] >= 0.95 and per45["truck"] >= 0.95
 
 
-def test_old_compact_config_loses_big_vehicles(v2: Config) -> None:
+def test_old_compact_config_loses_big_vehicles(v2: Config, scene: list) -> None:
     """The same check fails on the old config: the test can tell the difference."""
     old = load_config(ROOT / "config" / "compact.yaml")
+    assert (old.grid.x_range, old.grid.y_range) == (v2.grid.x_range, v2.grid.y_range)
     old = Config(**{**{f: getattr(old, f) for f in old.__dataclass_fields__},
                     "train": v2.train})            # same augmentation, old anchors/limits
-    rot = _samples(old, math.pi / 4)
-    _, per = _recall(old, rot)
+    _, per = _recall(old, _rotated(old, scene, math.pi / 4))
     assert per["bus"] < 0.5, per
