@@ -19,17 +19,22 @@ from ..model.postprocess import postprocess, postprocess_indices  # noqa: E402
 from .evaluator import (  # noqa: E402
     DEFAULT_THRESHOLDS,
     PEERS_GT_RANGE,
+    PROTOCOLS,
+    V2_GT_RANGE,
+    EvalProtocol,
     EvalReport,
     FrameResult,
     ThresholdResult,
     boxes_in_range_mask,
     evaluate,
+    protocol_frame,
     select_gt,
 )
 
 __all__ = [
-    "DEFAULT_THRESHOLDS", "PEERS_GT_RANGE", "EvalReport", "FrameResult", "ThresholdResult",
-    "boxes_in_range_mask", "evaluate", "select_gt", "box_corners_3d", "box_corners_bev",
+    "DEFAULT_THRESHOLDS", "PEERS_GT_RANGE", "PROTOCOLS", "V2_GT_RANGE", "EvalProtocol",
+    "EvalReport", "FrameResult", "ThresholdResult", "boxes_in_range_mask", "evaluate",
+    "protocol_frame", "select_gt", "box_corners_3d", "box_corners_bev",
     "paired_iou", "pairwise_iou", "nms_rotated", "nms_rotated_torch", "postprocess",
     "postprocess_indices",
 ]
