@@ -40,6 +40,7 @@ setup(
             "v2x-ahd-record = v2x_ahd_ros.tools.record:main",
             "v2x-ahd-launch = v2x_ahd_ros.tools.launch:main",
             "v2x-ahd-demo = v2x_ahd_ros.tools.demo:main",
+            "v2x-ahd-keys = v2x_ahd_ros.tools.keys:main",
             "encoder_node = v2x_ahd_ros.nodes.encoder_node:main",
             "fusion_node = v2x_ahd_ros.nodes.fusion_node:main",
         ],

@@ -34,7 +34,12 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler, Sampler, Subset
 
 from ..config import Config
-from ..model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from ..model.checkpoint import (
+    feature_envelopes,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+)
 from ..model.detector import V2XAHD
 from ..model.inference import detect_batch
 from .augment import Augmenter
@@ -396,8 +401,21 @@ class Trainer:
     def _checkpoint(self, name: str, metrics: dict[str, Any], wall: float) -> Path:
         path = self.out / name
         save_checkpoint(path, unwrap(self.model), self.cfg, metrics=metrics,
-                        train_state=self._train_state(wall))
+                        train_state=self._train_state(wall), envelopes=self._envelopes())
         return path
+
+    def _envelopes(self, n_samples: int = 16) -> dict[str, Any] | None:
+        """Value ranges of the wire map on evenly spaced training samples (receivers refuse maps
+        far outside them); once per iteration, so best.pt and last.pt share them."""
+        if getattr(self, "_env", (None, None))[0] != self.iteration:
+            from ..data.dataset import collate
+
+            idx = evenly_spaced(len(self.train_set), n_samples)
+            samples = (self.train_set[i] for i in idx)
+            env = feature_envelopes(unwrap(self.model),
+                                    (collate([s]) for s in samples if s is not None))
+            self._env = (self.iteration, env)
+        return self._env[1]
 
     def _done(self) -> bool:
         if self.max_iters is not None and self.iteration >= self.max_iters:
