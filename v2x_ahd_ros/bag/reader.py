@@ -47,6 +47,10 @@ log = logging.getLogger(__name__)
 
 _WARN_PER_KEY = 3          # warnings per (reason, topic) before going quiet (counts continue)
 _MAX_RECORD = 1 << 30      # refuse records larger than 1 GiB (a corrupt length field)
+# A corrupt chunk header may claim any uncompressed size and the decompressor allocates it
+# up front: refuse claims beyond this ratio to the compressed bytes (zstd/lz4 on sensor data
+# stay far below it).
+_MAX_CHUNK_RATIO = 1024
 
 
 class BagError(RuntimeError):
@@ -265,7 +269,10 @@ class BagReader:
             self._file_error(f, f"cannot open: {e}", 0)
             return
         with fh:
-            reader = StreamReader(fh, emit_chunks=True, record_size_limit=_MAX_RECORD)
+            # No record can be longer than the file: a corrupt length field must not make the
+            # stream reader allocate up to _MAX_RECORD bytes (found by test_fuzz_decoders).
+            limit = min(_MAX_RECORD, max(f.stat().st_size, 1))
+            reader = StreamReader(fh, emit_chunks=True, record_size_limit=limit)
             records = reader.records
             saw_footer = False
             while True:
@@ -283,6 +290,10 @@ class BagReader:
                                                   or rec.message_start_time > log_range[1]):
                         continue  # cheap skip: the chunk header carries its time range
                     try:
+                        claim = int(rec.uncompressed_size)
+                        if claim > min(_MAX_RECORD, _MAX_CHUNK_RATIO * len(rec.data) + (1 << 20)):
+                            raise ValueError(f"claims {claim} uncompressed bytes for "
+                                             f"{len(rec.data)} compressed")
                         inner = breakup_chunk(rec, validate_crc=True)
                     except Exception as e:  # noqa: BLE001 - one bad chunk; later chunks may be fine
                         text = (f"{f}: corrupt chunk (log time {rec.message_start_time}-"

@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     env = add_envelopes(args.checkpoint, args.bags, args.max_samples)
     print(f"{args.checkpoint}: envelopes of {env['channels']} channels from {env['samples']} "
-          f"agent maps, min {min(env['min']):.3f} max {max(env['max']):.3f}")
+          f"samples, min {min(env['min']):.3f} max {max(env['max']):.3f}")
     return 0
 
 

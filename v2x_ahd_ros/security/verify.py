@@ -11,6 +11,7 @@
 * ``unknown_agent``: the agent is not in the allowlist;
 * ``agent_type``: the message's agent type differs from the allowlist's;
 * ``unknown_key``: the key id is not one of the agent's keys; ``revoked_key``: it is revoked;
+* ``malformed``: a field that cannot be packed into the signed bytes (e.g. out of range);
 * ``bad_signature``: the signature does not verify (any covered field or the payload changed);
 * ``replayed``: the sequence does not rise above the last accepted one of that agent and kind;
 * ``stale``: the stamp is more than ``window_s`` older than the newest accepted stamp of that
@@ -25,6 +26,7 @@ so a restarted encoder continues above the numbers it used before.
 
 from __future__ import annotations
 
+import struct
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -145,7 +147,12 @@ class Verifier:
         if kid in self.trust.revoked:
             raise AuthError("revoked_key", f"{what}: key {kid} is revoked")
         try:
-            ta.keys[kid].verify(tag[_KID_BYTES:], signed_bytes(msg, kind, digest))
+            covered = signed_bytes(msg, kind, digest)
+        except (struct.error, ValueError, TypeError, AttributeError, OverflowError) as exc:
+            raise AuthError("malformed", f"{what}: fields cannot be packed for the signature "
+                                         f"check ({exc})") from None
+        try:
+            ta.keys[kid].verify(tag[_KID_BYTES:], covered)
         except InvalidSignature:
             raise AuthError("bad_signature", f"{what}: signature does not verify with key "
                                              f"{kid}") from None
