@@ -14,6 +14,7 @@ from v2x_ahd_ros.config import GridSpec
 from v2x_ahd_ros.features import GRID_KEYS, FeatureSpec, encode_feature, fill_feature_msg
 from v2x_ahd_ros.geometry import se3, yaw_to_quat
 from v2x_ahd_ros.security import (
+    KIND_CLOUD,
     KIND_DETECTIONS,
     KIND_FEATURE,
     AuthError,
@@ -248,10 +249,17 @@ def test_attestation_digests():
     assert detections_digest(msg) == d1 and len(d1) == 32
     msg.detections[1].bbox.center.position.x = 9.5
     assert detections_digest(msg) != d1
-    cf = xyzi_to_cloud_fields(np.ones((10, 4), np.float32))
+    from v2x_ahd_ros.bag.detections import detections_to_boxes
+    from v2x_ahd_ros.security.canonical import boxes_digest, points_digest
+
+    ds = detections_to_boxes(msg)
+    assert boxes_digest(ds.boxes, ds.scores) == detections_digest(msg)
+    pts = np.random.default_rng(0).random((10, 4)).astype(np.float32)
+    cf = xyzi_to_cloud_fields(pts)
     cloud = NS(height=cf.height, width=cf.width, point_step=cf.point_step, row_step=cf.row_step,
                is_bigendian=False, fields=cf.fields, data=bytearray(cf.data))
     c1 = cloud_digest(cloud)
+    assert c1 == points_digest(pts)            # the sender's array = what the receiver decodes
     cloud.data[0] ^= 1
     assert cloud_digest(cloud) != c1
     att = fill_attestation(blank_msg(), stamp_sec=5, stamp_nanosec=0, frame_id="cav_1/lidar",
@@ -314,3 +322,54 @@ def test_nonfinite_intensities_counted():
     pts[1, 3], pts[3, 3] = np.nan, np.inf
     assert nonfinite_intensities(pts) == 2
     assert nonfinite_intensities(np.zeros((0, 4))) == 0
+
+
+def test_trust_gate_counts_each_refusal(keydir):
+    from v2x_ahd_ros.runtime.diagnostics import Diagnostics
+    from v2x_ahd_ros.security.canonical import boxes_digest, points_digest
+    from v2x_ahd_ros.security.gate import TrustGate, TrustParams
+
+    logs: list[str] = []
+    diag = Diagnostics("fusion", logs.append, period_s=0.0)
+    with pytest.raises(ValueError, match="trust_file"):
+        TrustGate(TrustParams(), diag)
+    env = {"format": "v2x_ahd_envelope/1", "min": [0.0] * 4, "max": [1.0] * 4}
+    gate = TrustGate(TrustParams(trust_file=str(trust_path(keydir))), diag, env,
+                     info=logs.append, warn=logs.append)
+    assert set(gate.known_agents) == {"cav_0", "cav_1", "rsu_0"} and gate.signatures_required
+    s = signer(keydir, "cav_1")
+    assert gate.feature_msg(s.sign(feature_msg(seq=1)), 0, "cav_1")
+    assert not gate.feature_msg(feature_msg(seq=2), 0, "cav_1")
+    bad_q = feature_msg(seq=3)
+    o = bad_q.sensor_pose.orientation
+    o.x, o.y, o.z, o.w = 1e-9, 0.0, 0.0, 1e-9
+    assert not gate.feature_msg(s.sign(bad_q), 0, "cav_1")
+    assert gate.feature_tensor("cav_1", 5, np.full((4, 4, 8), 0.5, np.float32))
+    assert not gate.feature_tensor("cav_1", 5, np.full((4, 4, 8), 65504.0, np.float32))
+    boxes, scores = np.array([[5.0, 1, 0, 4, 2, 1.5, 0.3]]), np.array([0.9])
+    att = fill_attestation(blank_msg(), stamp_sec=6, stamp_nanosec=0, frame_id="cav_1/lidar",
+                           agent_id="cav_1", agent_type=0, sequence=5, T_map_sensor=np.eye(4),
+                           digest=boxes_digest(boxes, scores))
+    assert gate.attestation(s.sign(att, KIND_DETECTIONS), "detections", 0, "cav_1") == (
+        "cav_1", 6 * NS_PER_S)
+    assert gate.payload("cav_1", 6 * NS_PER_S, "detections", (boxes, scores))
+    assert not gate.payload("cav_1", 6 * NS_PER_S, "detections", (boxes, scores))   # used up
+    att.sequence, att.header.stamp.sec = 6, 7
+    gate.attestation(s.sign(att, KIND_DETECTIONS), "detections", 0, "cav_1")
+    assert not gate.payload("cav_1", 7 * NS_PER_S, "detections", (boxes + 1, scores))
+    pts = np.ones((5, 4), np.float32)
+    att2 = fill_attestation(blank_msg(), stamp_sec=8, stamp_nanosec=0, frame_id="cav_1/lidar",
+                            agent_id="cav_1", agent_type=0, sequence=1, T_map_sensor=np.eye(4),
+                            digest=points_digest(pts))
+    assert gate.attestation(att2, "points", 0, "cav_1") is None            # unsigned
+    assert gate.attestation(s.sign(att2, KIND_CLOUD), "points", 0, "cav_0") is None  # mismatch
+    for reason in ("unsigned", "bad_quaternion", "envelope", "payload_mismatch",
+                   "agent_mismatch"):
+        assert diag.drops[reason] >= 1, (reason, diag.drops)
+    assert diag.drops["unsigned"] >= 3
+    lab = TrustGate(TrustParams(accept_unsigned=True), diag, None, info=logs.append,
+                    warn=logs.append)
+    assert lab.feature_msg(feature_msg(seq=9), 0) and diag.counts["unsigned_accepted"] == 1
+    assert lab.payload("cav_1", 1, "points", pts)
+    assert any("accept_unsigned is ON" in m for m in logs)
+    assert any("no feature value envelopes" in m for m in logs)

@@ -27,7 +27,7 @@ Kinds: ``KIND_FEATURE`` (1) a CooperativeFeature, payload = its ``payload`` fiel
 ``KIND_DETECTIONS`` (2) and ``KIND_CLOUD`` (3) are attestations of a late/early payload (see
 :mod:`v2x_ahd_ros.security.attest`): the attestation is a CooperativeFeature with an empty tensor
 whose ``payload`` field carries the 32-byte digest of the payload message's content
-(:func:`detections_digest`, :func:`cloud_digest`).
+(:func:`detections_digest`, :func:`cloud_digest`: hashes of the decoded numbers, never of CDR).
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ import numpy as np
 
 __all__ = [
     "KIND_CLOUD", "KIND_DETECTIONS", "KIND_FEATURE", "KINDS", "MAGIC", "VERSION",
-    "cloud_digest", "detections_digest", "payload_bytes", "signed_bytes",
+    "boxes_digest", "cloud_digest", "detections_digest", "payload_bytes", "points_digest",
+    "signed_bytes",
 ]
 
 MAGIC = b"V2XAHD-SIG"
@@ -99,32 +100,39 @@ def signed_bytes(msg: Any, kind: int = KIND_FEATURE, digest: bytes | None = None
     return b"".join(parts)
 
 
-def _g(obj: Any, name: str) -> Any:
-    return obj[name] if isinstance(obj, dict) else getattr(obj, name)
+def boxes_digest(boxes: np.ndarray, scores: np.ndarray) -> bytes:
+    """SHA-256 of late-mode content: (K, 7) boxes and (K,) scores as float64."""
+    b = np.ascontiguousarray(np.asarray(boxes, np.float64).reshape(-1, 7), "<f8")
+    s = np.ascontiguousarray(np.asarray(scores, np.float64).reshape(-1), "<f8")
+    h = hashlib.sha256(b"detections/1")
+    h.update(struct.pack("<Q", len(s)))
+    h.update(b.tobytes())
+    h.update(s.tobytes())
+    return h.digest()
+
+
+def points_digest(points: np.ndarray) -> bytes:
+    """SHA-256 of early-mode content: (N, 4) float32 x, y, z, intensity."""
+    p = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 4), "<f4")
+    h = hashlib.sha256(b"points/1")
+    h.update(struct.pack("<Q", len(p)))
+    h.update(p.tobytes())
+    return h.digest()
 
 
 def detections_digest(msg: Any) -> bytes:
-    """SHA-256 of what the fusion uses of a Detection3DArray: the decoded (K, 7) boxes and
-    scores as float64 (both sides run the same decoder on the same field values)."""
+    """Digest of a Detection3DArray: :func:`boxes_digest` of what the fusion decodes from it
+    (``bag.detections.detections_to_boxes``), so sender and receiver hash the same numbers
+    whatever the CDR padding or message library."""
     from v2x_ahd_ros.bag.detections import detections_to_boxes
 
     ds = detections_to_boxes(msg)
-    h = hashlib.sha256(b"detections/1")
-    h.update(struct.pack("<Q", len(ds.scores)))
-    h.update(np.ascontiguousarray(ds.boxes, "<f8").tobytes())
-    h.update(np.ascontiguousarray(ds.scores, "<f8").tobytes())
-    return h.digest()
+    return boxes_digest(ds.boxes, ds.scores)
 
 
 def cloud_digest(msg: Any) -> bytes:
-    """SHA-256 of a PointCloud2's layout (size, steps, endianness, fields) and its data bytes."""
-    h = hashlib.sha256(b"cloud/1")
-    h.update(struct.pack("<IIIIB", int(_g(msg, "height")), int(_g(msg, "width")),
-                         int(_g(msg, "point_step")), int(_g(msg, "row_step")),
-                         int(bool(_g(msg, "is_bigendian")))))
-    for f in _g(msg, "fields"):
-        h.update(_s(_g(f, "name")))
-        h.update(struct.pack("<IBI", int(_g(f, "offset")), int(_g(f, "datatype")),
-                             int(_g(f, "count"))))
-    h.update(payload_bytes(_g(msg, "data")))
-    return h.digest()
+    """Digest of a PointCloud2: :func:`points_digest` of what the fusion decodes from it
+    (``pointcloud.cloud_to_xyzi``); raises PointCloudError on a malformed cloud."""
+    from v2x_ahd_ros.pointcloud import cloud_to_xyzi
+
+    return points_digest(cloud_to_xyzi(msg)[0])
