@@ -34,6 +34,11 @@
     poll_period_s: 0.05
     diagnostics_period_s: 1.0
     warn_period_s: 2.0           # throttle: one warning per drop reason per period
+    signing_key: ""              # Ed25519 private key of this agent (v2x-ahd-keys generate AGENT;
+                                 # file mode 0600); "" = unsigned, refused by fusion nodes that
+                                 # require signatures (the default below)
+    max_position_m: 1.0e7        # poses farther from the map origin are refused; quaternions
+                                 # with | |q| - 1 | > 1e-3 are refused (never normalized)
 
 /**/fusion_node:
   ros__parameters:
@@ -42,7 +47,8 @@
     checkpoint: ""               # required (model; grid and head thresholds in late mode)
     device: auto
     threads: 1
-    agents: [""]                 # expected agents; [""] or [] = discover /<agent>/<suffix> topics
+    agents: [""]                 # expected agents; [""] or [] = the trust file's agents (with
+                                 # accept_unsigned and no trust file: discover any agent)
     discovery_period_s: 1.0
     wait_s: 0.05                 # wait this long after the ego's own input for the others
     max_age_s: 0.15              # others' stamps further than this from the ego sweep: stale
@@ -57,3 +63,11 @@
     poll_period_s: 0.01
     diagnostics_period_s: 1.0
     warn_period_s: 2.0
+    # Trust (v2x_ahd_ros/security; docs/nodes.md "Trust"): signatures are REQUIRED.
+    trust_file: ""               # allowlist: keys/trust.yaml from `v2x-ahd-keys --dir keys
+                                 # generate cav_0 cav_1 ...` (v2x-ahd-launch and the demo make it)
+    accept_unsigned: false       # lab mode only: believe unsigned input (logged loudly)
+    replay_window_s: 2.0         # stamps this far behind an agent's newest accepted: stale
+    clock_window_s: -1.0         # stamps this far behind the node clock: stale (< 0: off, for
+                                 # replayed bags; set e.g. 1.0 on live sensors)
+    max_position_m: 1.0e7        # shared poses farther from the map origin are refused

@@ -83,7 +83,8 @@ def test_encoder_feature_matches_model_and_codec(runner, scene):
     enc = _encoder(runner, rsu, diag)
     assert enc.on_pose(T0, frame.poses["rsu_0"], T0) == []
     (o,) = enc.on_cloud(frame.clouds["rsu_0"], T0, T0, frame_id="rsu_0/lidar")
-    assert o.processing_ms > 0 and o.feature["sequence"] == 0
+    # the sequence starts at wall-clock microseconds (a restart continues above it)
+    assert o.processing_ms > 0 and o.feature["sequence"] == o.sequence > 1_600_000_000_000_000
     d = decode_feature(o.feature, enc.spec)
     # The encoder applies the RSU's height normalization before the model.
     pts = frame.clouds["rsu_0"].copy()

@@ -70,6 +70,7 @@ class CloudStats:
     n_in: int = 0
     n_out: int = 0
     nonfinite_dropped: int = 0
+    nonfinite_intensity: int = 0          # NaN/Inf intensities (set to 0)
     intensity_missing: bool = False
     intensity_scale: float = 1.0          # divisor applied to the raw intensity
     notes: list[str] = field(default_factory=list)
@@ -232,6 +233,7 @@ def cloud_to_xyzi(msg: Any, *, intensity_scale: float | str = "auto",
         inten = inten / np.float32(scale)
         bad_i = ~np.isfinite(inten)
         if bad_i.any():
+            stats.nonfinite_intensity = int(bad_i.sum())
             stats.notes.append(f"{int(bad_i.sum())} non-finite intensities set to 0")
             inten[bad_i] = 0.0
         out[:, 3] = np.clip(inten, 0.0, 1.0)

@@ -56,6 +56,8 @@ DEFAULTS = {
     "max_points": 200000, "pose_tolerance_s": 0.02, "pose_wait_s": 0.2,
     "future_tolerance_s": 0.5, "poll_period_s": 0.05, "diagnostics_period_s": 1.0,
     "warn_period_s": 2.0,
+    "signing_key": "",           # Ed25519 private key (v2x-ahd-keys); "" = publish unsigned
+    "max_position_m": 1e7,       # poses farther from the map origin are refused
 }
 
 
@@ -102,6 +104,7 @@ class EncoderNode(Node):
         if payload.with_pose:
             self.pub_pose = self.create_publisher(
                 PoseStamped, p["shared_pose_topic"] or f"/{agent}/shared_pose", out_q)
+        self.signer, self.pub_auth = self._signer(p, agent, payload, out_q)
         self.pub_time = self.create_publisher(Float64, "~/processing_time_ms", 10)
         from diagnostic_msgs.msg import DiagnosticArray
 
@@ -149,9 +152,17 @@ class EncoderNode(Node):
                 self._pose(t.header.frame_id, stamp_ns(t.header.stamp), t.transform)
 
     def _pose(self, frame_id: str, stamp: int, pose: Any) -> None:
+        from v2x_ahd_ros.security.plausibility import PlausibilityError, check_pose
+
         if frame_id and frame_id != self.params.world_frame_id:
             self.diag.drop("pose_frame", f"{self.params.agent_id}: pose at {stamp} ns is in "
                                          f"'{frame_id}', expected '{self.params.world_frame_id}'")
+            return
+        try:        # refused, never normalized: (1e-9, 0, 0, 1e-9) is not a rotation
+            check_pose(pose, max_position_m=float(self.p["max_position_m"]),
+                       what=f"{self.params.agent_id}: pose at {stamp} ns")
+        except PlausibilityError as exc:
+            self.diag.drop(exc.reason, str(exc))
             return
         try:
             T = pose_to_matrix(pose)
@@ -182,10 +193,28 @@ class EncoderNode(Node):
         self._det_classes = (Detection3DArray, Detection3D, ObjectHypothesisWithPose)
         return self._det_classes
 
+    def _signer(self, p: dict[str, Any], agent: str, payload: Any, qos: Any) -> tuple[Any, Any]:
+        """The agent's Signer (key file 0600) and, for late/early, the attestation publisher."""
+        if not p["signing_key"]:
+            self.get_logger().error(f"!!! no signing_key: '{agent}' publishes UNSIGNED data, "
+                                    "which fusion nodes requiring signatures refuse !!!")
+            return None, None
+        from v2x_ahd_ros.security.verify import Signer
+
+        signer = Signer.from_file(p["signing_key"], agent)
+        self.get_logger().info(f"signing as '{agent}' with key {signer.key_id}")
+        if payload.kind == "feature":
+            return signer, None
+        from v2x_ahd_ros.security.attest import ATTEST_SUFFIX
+
+        return signer, self.create_publisher(self._feature_class(), f"/{agent}/{ATTEST_SUFFIX}",
+                                             qos)
+
     def _feature_msg(self, o: EncoderOutput) -> Any:
         from v2x_ahd_ros.features import fill_feature_msg
 
-        return fill_feature_msg(self._feature_cls(), o.feature)
+        msg = fill_feature_msg(self._feature_cls(), o.feature)
+        return self.signer.sign(msg) if self.signer is not None else msg
 
     def _detections_msg(self, o: EncoderOutput) -> Any:
         from v2x_ahd_ros.bag.detections import fill_detection_array
@@ -210,7 +239,15 @@ class EncoderNode(Node):
 
     def _publish(self, outputs: list[EncoderOutput]) -> None:
         for o in outputs:
-            self.pub_out.publish(self._to_msg(o))
+            msg = self._to_msg(o)
+            if self.pub_auth is not None:      # late/early: the signed companion attestation
+                from v2x_ahd_ros.security.attest import attest_payload
+
+                self.pub_auth.publish(attest_payload(
+                    self._feature_cls(), msg, self.strategy.payload.kind, self.signer,
+                    agent_type=self.params.agent_type, sequence=o.sequence,
+                    T_map_sensor=o.T_map_sensor, world_frame_id=self.params.world_frame_id))
+            self.pub_out.publish(msg)
             if self.pub_pose is not None:
                 sec, nsec = divmod(o.stamp_ns, 1_000_000_000)
                 ps = PoseStamped()

@@ -52,6 +52,9 @@ DEFAULTS = {
     "future_tolerance_s": 0.5, "ego_sensor_height": 1.8,
     "detections_topic": "", "markers_topic": "", "marker_lifetime_s": 0.3,
     "qos_depth": 10, "poll_period_s": 0.01, "diagnostics_period_s": 1.0, "warn_period_s": 2.0,
+    # trust (security/gate.py): allowlist, lab mode, replay windows, pose bound
+    "trust_file": "", "accept_unsigned": False, "replay_window_s": 2.0, "clock_window_s": -1.0,
+    "max_position_m": 1e7,
 }
 _NAME = re.compile(r"^/([A-Za-z][A-Za-z0-9_]*)/([a-z_]+)$")
 
@@ -77,7 +80,16 @@ class FusionNode(Node):
             ego_sensor_height=float(p["ego_sensor_height"]))
         self.diag = Diagnostics(f"fusion {ego}", self.get_logger().warning,
                                 float(p["warn_period_s"]))
-        self.core = FusionCore(params, runner, self.diag)
+        from v2x_ahd_ros.security.gate import TrustGate, TrustParams
+
+        log = self.get_logger()
+        self.gate = TrustGate(
+            TrustParams(trust_file=p["trust_file"], accept_unsigned=bool(p["accept_unsigned"]),
+                        replay_window_s=float(p["replay_window_s"]),
+                        clock_window_s=float(p["clock_window_s"]),
+                        max_position_m=float(p["max_position_m"])),
+            self.diag, runner.envelopes, info=log.info, warn=log.error)
+        self.core = FusionCore(params, runner, self.diag, gate=self.gate)
         self.strategy = self.core.strategy
         runner.warmup(self.strategy.ego_warmup)
         self.p, self.params = p, params
@@ -133,6 +145,10 @@ class FusionNode(Node):
         if payload.with_pose:
             self.create_subscription(PoseStamped, f"/{agent}/shared_pose",
                                      lambda b, a=agent: self._on_pose(a, b), q, raw=True)
+            from v2x_ahd_ros.security.attest import ATTEST_SUFFIX
+
+            self.create_subscription(self._feature_class(), f"/{agent}/{ATTEST_SUFFIX}",
+                                     lambda b, a=agent: self._on_attestation(a, b), q, raw=True)
 
     @guarded
     def _discover(self) -> None:
@@ -156,18 +172,17 @@ class FusionNode(Node):
     # -- callbacks -----------------------------------------------------------------------------
     @guarded
     def _on_feature(self, agent: str, raw: bytes) -> None:
-        from v2x_ahd_ros.features import FeatureError, fields_from_msg
-
         msg = self._decode(raw, self._feature_class(), agent, "feature")
         if msg is None:
             return
-        try:
-            fields = fields_from_msg(msg)
-        except FeatureError as exc:
-            self.diag.drop(exc.reason, f"agent '{agent}': {exc}")
-            return
-        self._publish(self.core.on_feature(fields, now_ns(self), topic_agent=agent,
-                                           nbytes=len(raw)))
+        self._publish(self.core.on_feature_msg(msg, now_ns(self), topic_agent=agent,
+                                               nbytes=len(raw)))
+
+    @guarded
+    def _on_attestation(self, agent: str, raw: bytes) -> None:
+        msg = self._decode(raw, self._feature_class(), agent, "attestation")
+        if msg is not None:
+            self._publish(self.core.on_attestation(msg, now_ns(self), topic_agent=agent))
 
     @guarded
     def _on_dets(self, agent: str, raw: bytes) -> None:
@@ -190,17 +205,21 @@ class FusionNode(Node):
             return
         stamp = stamp_ns(msg.header.stamp)
         try:
-            pts, _ = cloud_to_xyzi(msg)
+            pts, stats = cloud_to_xyzi(msg)
         except PointCloudError as exc:
             self.diag.drop("malformed_cloud", f"agent '{agent}': shared cloud at {stamp} ns: {exc}")
             return
+        if stats.nonfinite_intensity:
+            self.diag.note("nonfinite_intensity", f"agent '{agent}': shared cloud at {stamp} ns: "
+                                                  f"{stats.nonfinite_intensity} NaN/Inf "
+                                                  "intensities set to 0")
         self._publish(self.core.on_points(agent, stamp, pts, len(raw), now_ns(self),
                                           msg.header.frame_id))
 
     @guarded
     def _on_pose(self, agent: str, raw: bytes) -> None:
         msg = self._decode(raw, PoseStamped, agent, "shared pose")
-        if msg is None:
+        if msg is None or not self.gate.pose(msg.pose, f"shared pose of agent '{agent}'"):
             return
         try:
             T = pose_to_matrix(msg.pose)

@@ -51,6 +51,11 @@ class NodeProcess:
                  namespace: str = "") -> None:
         key = {"encoder": "encoder_node", "fusion": "fusion_node"}[node]
         tag = f"{node}_{namespace.strip('/') or 'root'}"
+        if node == "fusion" and "trust_file" not in params and "accept_unsigned" not in params:
+            # The shipped config requires signatures. Tests that are not about trust publish
+            # hand-made, unsigned messages: they run the fusion node in the (loudly logged) lab
+            # mode. Trust tests pass trust_file and leave this off (test_trust_nodes.py).
+            params = {**params, "accept_unsigned": True}
         self.params_file = workdir / f"{tag}.yaml"
         self.params_file.write_text(yaml.safe_dump({f"/**/{key}": {"ros__parameters": params}}))
         self.log_path = workdir / f"{tag}.log"

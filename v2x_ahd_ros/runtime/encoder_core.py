@@ -66,6 +66,7 @@ class EncoderOutput:
     scores: np.ndarray | None = None
     points: np.ndarray | None = None             # early: (N, 4) sensor frame
     n_points: int = 0
+    sequence: int = 0                            # the agent's message counter (signed)
     processing_ms: float = 0.0
     stages_ms: dict[str, float] = field(default_factory=dict)
 
@@ -131,7 +132,11 @@ class EncoderCore:
             spec = runner.feature_spec()
         self.spec = spec
         self.poses = PoseBuffer()
-        self.sequence = 0
+        # Starts at wall-clock microseconds: a restarted encoder continues above the numbers it
+        # used before, so receivers' replay checks (sequence must rise) accept it at once.
+        from v2x_ahd_ros.security.verify import initial_sequence
+
+        self.sequence = initial_sequence()
         self._last_stamp: int | None = None
         self._pending: list[tuple[int, np.ndarray, int]] = []   # (stamp, points, arrival ns)
 
@@ -252,11 +257,10 @@ class EncoderCore:
         except FeatureError as exc:
             self.diag.drop(exc.reason, str(exc))
             return None
-        if shared.feature is not None:
-            self.sequence += 1
+        seq, self.sequence = self.sequence, self.sequence + 1
         res = EncoderOutput(stamp_ns=stamp_ns, T_map_sensor=T, mode=self.p.mode,
                             feature=shared.feature, boxes=shared.boxes, scores=shared.scores,
-                            points=shared.points, n_points=int(pts.shape[0]))
+                            points=shared.points, n_points=int(pts.shape[0]), sequence=seq)
         res.processing_ms = (time.perf_counter() - t0) * 1e3
         res.stages_ms = dict(timings.ms)
         self.diag.time("processing_ms", res.processing_ms)

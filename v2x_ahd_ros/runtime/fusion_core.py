@@ -18,6 +18,13 @@ counted, throttled drop):
 * with an ego-only strategy (``none``) every other agent's contribution is ``ego_only`` and a
   frame fires as soon as the ego's own contribution arrives;
 * ego stamps that do not advance are ``out_of_order``; stamps ahead of the clock ``future_stamp``;
+  an ego stamp ahead of the clock but inside the tolerance is fused, yet never becomes the
+  reference of the ordering or of ``stale`` (so it cannot make the next real sweeps look old);
+* with a trust gate (``security.gate.TrustGate``), nothing is believed before it passed the gate:
+  features are verified (signature, allowlist, replay, pose) before decoding and checked against
+  the value envelopes after; late/early payloads need a verified attestation whose signed pose
+  replaces ``/<agent>/shared_pose`` and whose digest must match the payload; without an agents
+  list the allowlist's agents are the expected ones;
 * an agent holding more than ``buffer_per_agent`` unused contributions loses its oldest one
   (``buffer_overflow``), so an agent running ahead of a silent ego cannot grow the buffer.
 
@@ -35,8 +42,8 @@ from typing import Any
 
 import numpy as np
 
-from v2x_ahd_ros.features import FeatureError, FeatureSpec, decode_feature
-from v2x_ahd_ros.geometry import inv_se3, is_rigid_transform
+from v2x_ahd_ros.features import FeatureError, FeatureSpec, decode_feature, fields_from_msg
+from v2x_ahd_ros.geometry import inv_se3, is_rigid_transform, pose_to_matrix
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
 from v2x_ahd_ros.strategy import Contribution, Strategy, get_strategy
 
@@ -82,6 +89,7 @@ class FusionOutput:
 class _Frame:
     ego: Contribution
     deadline_ns: int
+    ahead: bool = False          # the ego stamp was ahead of the clock when it arrived
 
 
 class PosePairer:
@@ -150,8 +158,11 @@ class FusionCore:
     no model on the ego, i.e. late: then ``cfg`` gives the head thresholds and grid)."""
 
     def __init__(self, params: FusionParams, runner: Any | None, diag: Diagnostics,
-                 spec: FeatureSpec | None = None, cfg: Any | None = None) -> None:
-        self.p, self.runner, self.diag = params, runner, diag
+                 spec: FeatureSpec | None = None, cfg: Any | None = None,
+                 gate: Any | None = None) -> None:
+        self.p, self.runner, self.diag, self.gate = params, runner, diag, gate
+        if gate is not None and not params.agents and gate.known_agents:
+            params.agents = tuple(gate.known_agents)     # the allowlist is the agents list
         self.strategy: Strategy = get_strategy(params.mode)
         if self.strategy.ego_needs_model and runner is None:
             raise ValueError(f"mode '{params.mode}' needs a model (checkpoint)")
@@ -165,10 +176,23 @@ class FusionCore:
         self._buf: dict[str, dict[int, Contribution]] = {}
         self._frames: list[_Frame] = []
         self._last_ego_stamp: int | None = None
+        self._order_ref: int | None = None          # newest ego stamp not ahead of the clock
         self._used: dict[str, deque[int]] = {}      # stamps already fused, per agent
         self.pairer = PosePairer(diag)
 
     # -- inputs --------------------------------------------------------------------------------
+    def on_feature_msg(self, msg: Any, now_ns: int, topic_agent: str | None = None,
+                       nbytes: int | None = None) -> list[FusionOutput]:
+        """A received CooperativeFeature message: through the trust gate, then decoded."""
+        if self.gate is not None and not self.gate.feature_msg(msg, now_ns, topic_agent):
+            return []
+        try:
+            fields = fields_from_msg(msg)
+        except FeatureError as exc:
+            self.diag.drop(exc.reason, f"agent '{topic_agent}': {exc}")
+            return []
+        return self.on_feature(fields, now_ns, topic_agent, nbytes)
+
     def on_feature(self, fields: dict[str, Any], now_ns: int, topic_agent: str | None = None,
                    nbytes: int | None = None) -> list[FusionOutput]:
         """A CooperativeFeature's fields (intermediate mode); ``nbytes``: serialized size."""
@@ -178,6 +202,9 @@ class FusionCore:
             self.diag.drop(exc.reason, f"{exc} (topic agent: {topic_agent})")
             return []
         if not self._check_agent(f.agent_id, topic_agent, f.stamp_ns):
+            return []
+        if self.gate is not None and not self.gate.feature_tensor(f.agent_id, f.stamp_ns,
+                                                                  f.tensor):
             return []
         c = Contribution(f.agent_id, f.stamp_ns, f.T_map_sensor, f.tensor,
                          f.nbytes if nbytes is None else int(nbytes), f.sensor_height, now_ns,
@@ -216,10 +243,33 @@ class FusionCore:
 
     def on_shared_pose(self, agent: str, stamp_ns: int, T: np.ndarray, now_ns: int
                        ) -> list[FusionOutput]:
-        """An agent's shared pose (late/early modes); pairs it with the payload of its stamp."""
+        """An agent's shared pose (late/early modes); pairs it with the payload of its stamp.
+        Ignored when signatures are required: the signed attestation carries the pose."""
+        if self.gate is not None and self.gate.signatures_required:
+            self.diag.count("shared_pose_ignored")
+            return []
         if not self._check_agent(agent, agent, stamp_ns):
             return []
         return self._paired(self.pairer.add_pose(agent, stamp_ns, T, now_ns), now_ns)
+
+    def on_attestation(self, msg: Any, now_ns: int, topic_agent: str | None = None
+                       ) -> list[FusionOutput]:
+        """A late/early payload's signed attestation (``/<agent>/shared_auth``): its pose pairs
+        with the payload of its stamp once the signature verified."""
+        if self.gate is None:
+            return []
+        got = self.gate.attestation(msg, self.strategy.payload.kind, now_ns, topic_agent)
+        if got is None:
+            return []
+        agent, stamp = got
+        if not self._check_agent(agent, topic_agent, stamp):
+            return []
+        try:
+            T = pose_to_matrix(msg.sensor_pose)
+        except ValueError as exc:
+            self.diag.drop("bad_pose", f"attestation of '{agent}' at {stamp} ns: {exc}")
+            return []
+        return self._paired(self.pairer.add_pose(agent, stamp, T, now_ns), now_ns)
 
     def add(self, c: Contribution, now_ns: int) -> list[FusionOutput]:
         """A validated contribution of any mode; may fire frames."""
@@ -285,22 +335,35 @@ class FusionCore:
         # Late/early payloads carry no sensor height; only the ego's is ever read (the frame's
         # height normalization), and that is the ego_sensor_height parameter.
         h = self.p.ego_sensor_height
+        kind = self.strategy.payload.kind
         for agent, stamp, payload, nbytes, T in items:
+            if self.gate is not None and not self.gate.payload(agent, stamp, kind, payload):
+                continue
             out += self.add(Contribution(agent, stamp, T, payload, nbytes, h, now_ns), now_ns)
         return out
 
     def _add_ego(self, c: Contribution, now_ns: int) -> list[FusionOutput]:
-        last = self._frames[-1].ego.stamp_ns if self._frames else self._last_ego_stamp
-        if last is not None and c.stamp_ns <= last:
-            reason = "duplicate_agent" if c.stamp_ns == last else "out_of_order"
+        # Ordering reference: the newest ego stamp that was not ahead of the clock (pending or
+        # fired). A stamp ahead of the clock (inside the tolerance) is fused but never moves it.
+        pending = [f.ego.stamp_ns for f in self._frames if not f.ahead]
+        last = max(pending) if pending else self._order_ref
+        if last is not None and c.stamp_ns <= last or any(
+                f.ego.stamp_ns == c.stamp_ns for f in self._frames):
+            same = c.stamp_ns == last or any(f.ego.stamp_ns == c.stamp_ns for f in self._frames)
+            reason = "duplicate_agent" if same else "out_of_order"
             self.diag.drop(reason, f"ego '{c.agent_id}' stamp {c.stamp_ns} ns does not advance "
                                    f"past {last} ns")
             return []
+        ahead = c.stamp_ns > now_ns
+        if ahead:
+            self.diag.note("ego_ahead_of_clock", f"ego '{c.agent_id}' stamp {c.stamp_ns} ns is "
+                                                 f"{(c.stamp_ns - now_ns) / 1e9:.3f} s ahead of "
+                                                 "the clock: fused, not used for ordering")
         out = []
         # A newer ego sweep closes the frames still waiting: their window cannot be useful now.
         while self._frames:
             out.append(self._fire(self._frames.pop(0)))
-        self._frames.append(_Frame(c, now_ns + int(self.p.wait_s * NS)))
+        self._frames.append(_Frame(c, now_ns + int(self.p.wait_s * NS), ahead))
         return out + self._fire_complete(now_ns)
 
     def _expected_others(self) -> set[str]:
@@ -323,7 +386,7 @@ class FusionCore:
             return [self._fire(fr)]
         return []
 
-    def _select(self, ego: Contribution) -> list[Contribution]:
+    def _select(self, ego: Contribution, ahead: bool = False) -> list[Contribution]:
         chosen: list[tuple[float, Contribution]] = []
         tol = self.p.max_age_s * NS
         p_ego = ego.T_map_sensor[:2, 3]
@@ -331,7 +394,8 @@ class FusionCore:
             buf = self._buf[agent]
             if not buf:
                 continue
-            for s in [s for s in buf if s < ego.stamp_ns - tol]:     # never usable again
+            # An ego frame ahead of the clock must not purge what the next real frames need.
+            for s in [s for s in buf if s < ego.stamp_ns - tol and not ahead]:
                 del buf[s]
                 self.diag.drop("stale", f"agent '{agent}': stamp {s} ns is "
                                         f"{(ego.stamp_ns - s) / 1e9:.3f} s older than the ego "
@@ -351,7 +415,9 @@ class FusionCore:
                 continue
             chosen.append((d, c))
         if len(chosen) > self.p.max_agents - 1:
-            chosen.sort(key=lambda dc: dc[0])
+            # Known agents (agents list / allowlist) first: unknown ones never evict them.
+            known = set(self.p.agents) | set(self.gate.known_agents if self.gate else ())
+            chosen.sort(key=lambda dc: (dc[1].agent_id not in known, dc[0]))
             for _, c in chosen[self.p.max_agents - 1:]:
                 self.diag.drop("over_max_agents", f"agent '{c.agent_id}' is beyond the "
                                                   f"{self.p.max_agents} nearest agents")
@@ -361,8 +427,10 @@ class FusionCore:
 
     def _fire(self, fr: _Frame) -> FusionOutput:
         ego = fr.ego
-        self._last_ego_stamp = ego.stamp_ns
-        group = self._select(ego)
+        if not fr.ahead:
+            self._last_ego_stamp = ego.stamp_ns
+            self._order_ref = max(ego.stamp_ns, self._order_ref or ego.stamp_ns)
+        group = self._select(ego, fr.ahead)
         t0 = time.perf_counter()
         T_map_ego = ego.T_map_sensor
         T_ego = np.stack([inv_se3(T_map_ego) @ c.T_map_sensor for c in group])

@@ -57,6 +57,7 @@ class ModelRunner:
         self.model = model.to(self.device).eval()
         self.cfg = cfg
         self.model_id = model_id
+        self.envelopes: dict[str, Any] | None = None
         self.ref_height = float(cfg.grid.ref_sensor_height)
         self.wire_dtype = str(cfg.compression.wire_dtype)
 
@@ -66,7 +67,9 @@ class ModelRunner:
         from v2x_ahd_ros.model.checkpoint import load_checkpoint
 
         model, cfg, info = load_checkpoint(str(path), map_location="cpu")
-        return cls(model, cfg, device=device, model_id=str(info["model_id"]), threads=threads)
+        runner = cls(model, cfg, device=device, model_id=str(info["model_id"]), threads=threads)
+        runner.envelopes = info.get("envelopes")     # feature value ranges (plausibility)
+        return runner
 
     # -- helpers -------------------------------------------------------------------------------
     def _shift(self, points: np.ndarray, sensor_height: float) -> np.ndarray:

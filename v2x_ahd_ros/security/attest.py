@@ -26,7 +26,7 @@ from typing import Any
 from v2x_ahd_ros.geometry import set_pose
 from v2x_ahd_ros.security.canonical import payload_bytes
 
-__all__ = ["ATTEST_SUFFIX", "attested_digest", "fill_attestation"]
+__all__ = ["ATTEST_SUFFIX", "attest_payload", "attested_digest", "fill_attestation"]
 
 ATTEST_SUFFIX = "shared_auth"
 
@@ -56,3 +56,25 @@ def attested_digest(msg: Any) -> bytes:
         raise ValueError(f"attestation of agent '{msg.agent_id}' carries a {len(d)}-byte digest "
                          f"and shape {list(msg.shape)}, expected 32 bytes and []")
     return d
+
+
+def attest_payload(att_msg: Any, payload_msg: Any, payload_kind: str, signer: Any, *,
+                   agent_type: int, sequence: int, T_map_sensor: Any,
+                   world_frame_id: str = "map", model_id: str = "") -> Any:
+    """The signed attestation of a built late (``"detections"``) or early (``"points"``) payload
+    message; the digest is taken from the message itself, decoded as the receiver decodes it."""
+    from v2x_ahd_ros.security.canonical import (
+        KIND_CLOUD,
+        KIND_DETECTIONS,
+        cloud_digest,
+        detections_digest,
+    )
+
+    kind, digest = ((KIND_DETECTIONS, detections_digest(payload_msg))
+                    if payload_kind == "detections" else (KIND_CLOUD, cloud_digest(payload_msg)))
+    st = payload_msg.header.stamp
+    fill_attestation(att_msg, stamp_sec=st.sec, stamp_nanosec=st.nanosec,
+                     frame_id=payload_msg.header.frame_id, agent_id=signer.agent_id,
+                     agent_type=agent_type, sequence=sequence, T_map_sensor=T_map_sensor,
+                     digest=digest, world_frame_id=world_frame_id, model_id=model_id)
+    return signer.sign(att_msg, kind)

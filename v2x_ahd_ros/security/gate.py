@@ -138,9 +138,6 @@ class TrustGate:
 
     def pose(self, pose: Any, what: str) -> bool:
         """A pose message as received (PoseStamped/Pose/Transform-like): quaternion, position."""
-        if hasattr(pose, "translation") and not hasattr(pose, "position"):   # Transform
-            pose = {"position": {k: getattr(pose.translation, k) for k in "xyz"},
-                    "orientation": {k: getattr(pose.rotation, k) for k in "xyzw"}}
         return self._pose_ok(pose, what)
 
     # -- late / early ------------------------------------------------------------------------

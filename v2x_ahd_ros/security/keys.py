@@ -33,7 +33,8 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 __all__ = [
-    "AGENT_TYPES", "KeyFileError", "TRUST_FORMAT", "TrustStore", "TrustedAgent", "generate_key",
+    "AGENT_TYPES", "KeyFileError", "TRUST_FORMAT", "TrustStore", "TrustedAgent", "ensure_keys",
+    "generate_key",
     "key_id", "load_private_key", "private_key_path", "public_raw", "revoke", "trust_path",
 ]
 
@@ -276,3 +277,23 @@ def revoke(keydir: str | Path, target: str) -> list[str]:
     store.revoked.update(ids)
     store.save(trust_path(keydir))
     return ids
+
+
+def ensure_keys(keydir: str | Path, agents: Any) -> dict[str, Path]:
+    """A key for every ``(name, agent_type)`` of ``agents`` (generated where missing, existing
+    ones kept and re-listed in trust.yaml); returns agent -> private key path. The launcher and
+    the demo call this so a run is signed without any manual step."""
+    keydir = Path(keydir)
+    out: dict[str, Path] = {}
+    for name, agent_type in agents:
+        path = private_key_path(keydir, name)
+        if not path.exists():
+            generate_key(keydir, name, agent_type)
+        else:
+            store = load_trust_or_empty(keydir)
+            key = load_private_key(path)          # also checks the file's permissions
+            if key_id(key) not in store.agents.get(name, TrustedAgent(0)).keys:
+                store.add(name, agent_type_code(agent_type), key.public_key())
+                store.save(trust_path(keydir))
+        out[name] = path
+    return out

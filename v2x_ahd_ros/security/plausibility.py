@@ -44,11 +44,13 @@ def _xyz(v: Any, keys: str) -> np.ndarray:
 
 def check_pose(pose: Any, *, quat_tol: float = QUAT_TOL, max_position_m: float = MAX_POSITION_M,
                what: str = "pose") -> None:
-    """A geometry_msgs Pose-like (object or dict; PoseStamped unwrapped) as carried on the wire.
+    """A geometry_msgs Pose-like (object or dict; PoseStamped unwrapped; Transform) as carried.
 
     Raises PlausibilityError ``bad_quaternion`` or ``position_bound``.
     """
-    if hasattr(pose, "pose") and not hasattr(pose, "position"):
+    if hasattr(pose, "translation") and not hasattr(pose, "position"):     # Transform
+        pose = {"position": pose.translation, "orientation": pose.rotation}
+    elif hasattr(pose, "pose") and not hasattr(pose, "position"):
         pose = pose.pose
     elif isinstance(pose, dict) and "pose" in pose and "position" not in pose:
         pose = pose["pose"]

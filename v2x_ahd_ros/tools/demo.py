@@ -264,6 +264,7 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
 
     specs = node_specs_for_bag(
         bag, ckpt, egos=[ego], mode=mode, params_file=args.params, only_agents=used,
+        keys_dir=out / "keys",           # every agent signs; the fusion node verifies
         encoder_params={"device": args.device, "threads": int(args.threads)},
         # Ego alone: nobody to wait for (the fusion node would otherwise sit out its window).
         fusion_params={"device": args.device, "threads": max(int(args.threads), 2),

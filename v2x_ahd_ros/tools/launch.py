@@ -309,13 +309,16 @@ def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequenc
                        mode: str = "intermediate", params_file: str | Path | None = None,
                        only_agents: Sequence[str] | None = None,
                        encoder_params: dict[str, Any] | None = None,
-                       fusion_params: dict[str, Any] | None = None) -> list[NodeSpec]:
+                       fusion_params: dict[str, Any] | None = None,
+                       keys_dir: str | Path | None = None) -> list[NodeSpec]:
     """Encoder per agent of the bag's agent list + fusion node per ego (default: first vehicle).
 
     ``only_agents`` restricts the agents launched (the egos are always among them; a strategy
     that fuses the ego alone, ``none``, launches only the egos' encoders). Parameters
     given to the nodes (names of H7's nodes): encoder ``agent_id, agent_type, sensor_height,
     mode, checkpoint``; fusion ``ego_id, mode, checkpoint, agents``; plus the extra dicts.
+    ``keys_dir``: every launched agent gets a key there (generated when missing) and signs with
+    it (``signing_key``); the fusion nodes verify against its ``trust.yaml`` (``trust_file``).
     """
     from v2x_ahd_ros.bag.reader import BagReader
 
@@ -337,6 +340,14 @@ def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequenc
         names = [a.name for a in agents]
     ckpt = str(Path(checkpoint).resolve())
     pfile = None if params_file is None else Path(params_file).resolve()
+    keys: dict[str, Any] = {}
+    trust: dict[str, Any] = {}
+    if keys_dir is not None:
+        from v2x_ahd_ros.security.keys import ensure_keys, trust_path
+
+        keys = {n: {"signing_key": str(k.resolve())} for n, k in ensure_keys(
+            keys_dir, [(a.name, int(a.agent_type)) for a in agents]).items()}
+        trust = {"trust_file": str(trust_path(keys_dir).resolve())}
     specs = []
     for a in agents:
         specs.append(NodeSpec(
@@ -344,14 +355,14 @@ def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequenc
             node_name="encoder_node", params_file=pfile,
             params={"agent_id": a.name, "agent_type": int(a.agent_type),
                     "sensor_height": float(a.sensor_height), "mode": mode,
-                    "checkpoint": ckpt, **(encoder_params or {})},
+                    "checkpoint": ckpt, **keys.get(a.name, {}), **(encoder_params or {})},
             subscribes=(a.points_topic,)))
     for ego in egos:
         specs.append(NodeSpec(
             label=f"fusion {ego}", module=FUSION_MODULE, namespace=f"/{ego}",
             node_name="fusion_node", params_file=pfile,
             params={"ego_id": ego, "mode": mode, "checkpoint": ckpt, "agents": names,
-                    **(fusion_params or {})},
+                    **trust, **(fusion_params or {})},
             publishes=(f"/{ego}/detections",),
             listens_to=tuple(f"encoder {n}" for n in names)))
     return specs
@@ -369,6 +380,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params", type=Path, default=default_params if default_params.is_file()
                    else None, help="ROS parameter file for all nodes (default config/nodes.yaml)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: env)")
+    p.add_argument("--keys", type=Path, default=Path("keys"),
+                   help="key directory: each agent signs with its key there, generated when "
+                        "missing (v2x-ahd-keys); the fusion nodes verify against its trust.yaml "
+                        "(default: ./keys)")
     p.add_argument("--wait-ready", type=float, nargs="?", const=120.0, default=None, metavar="S",
                    help="wait (up to S s, default 120) until every node's topics exist, then "
                         "print 'ready'; exit non-zero if they do not come up")
@@ -385,8 +400,8 @@ def main(argv: list[str] | None = None) -> int:
               "will fail to load it)", file=sys.stderr)
     try:
         specs = node_specs_for_bag(args.bag, args.checkpoint, egos=args.egos, mode=args.mode,
-                                   params_file=args.params)
-    except (OSError, ValueError, RuntimeError) as e:
+                                   params_file=args.params, keys_dir=args.keys)
+    except (OSError, ValueError, RuntimeError) as e:      # KeyFileError is a ValueError
         print(f"v2x-ahd-launch: {e}", file=sys.stderr)
         return 2
     stop = threading.Event()
