@@ -156,7 +156,7 @@ def test_encoder_survives_bad_clouds_and_poses(rig):
     assert rig.feat[-1].header.stamp.nanosec == 500 * MS
     v = wait_diag(rig, "cav_1", lambda v: all(_drops(v, k) >= 1 for k in (
         "malformed_cloud", "empty_cloud", "missing_pose", "out_of_order", "future_stamp",
-        "bad_pose")) and int(v.get("count/subsampled", 0)) >= 1, "encoder drop counters")
+        "bad_quaternion")) and int(v.get("count/subsampled", 0)) >= 1, "encoder drop counters")
     assert _drops(v, "empty_cloud") >= 2                     # empty + all-NaN
     assert int(v.get("count/nonfinite_points", 0)) >= 2
     log = rig.enc.log()

@@ -95,8 +95,12 @@ class _Frame:
 class PosePairer:
     """Pairs payloads with poses published separately (late/early modes) by exact stamp."""
 
-    def __init__(self, diag: Diagnostics, wait_s: float = 0.5, size: int = 16) -> None:
+    def __init__(self, diag: Diagnostics, wait_s: float = 0.5, size: int = 16,
+                 missing: tuple[str, str] = ("missing_pose", "shared pose")) -> None:
         self.diag, self.wait_ns, self.size = diag, int(wait_s * NS), size
+        # (reason, what) of a payload whose pose never came; with signatures required the pose
+        # comes from the signed attestation: ("unsigned", "verified attestation").
+        self.missing_reason, self.missing_what = missing
         self._poses: dict[str, dict[int, np.ndarray]] = {}
         self._items: dict[str, dict[int, tuple[Any, int, int]]] = {}
 
@@ -140,8 +144,9 @@ class PosePairer:
                 out.append((agent, stamp, payload, nbytes, poses.pop(stamp)))
                 del items[stamp]
             elif now_ns - arrived > self.wait_ns:
-                self.diag.drop("missing_pose", f"agent '{agent}': no shared pose for stamp "
-                                               f"{stamp} ns within {self.wait_ns / 1e9:.2f} s")
+                self.diag.drop(self.missing_reason, f"agent '{agent}': no {self.missing_what} "
+                                                    f"for stamp {stamp} ns within "
+                                                    f"{self.wait_ns / 1e9:.2f} s")
                 del items[stamp]
         return out
 
@@ -178,7 +183,9 @@ class FusionCore:
         self._last_ego_stamp: int | None = None
         self._order_ref: int | None = None          # newest ego stamp not ahead of the clock
         self._used: dict[str, deque[int]] = {}      # stamps already fused, per agent
-        self.pairer = PosePairer(diag)
+        secure = gate is not None and gate.signatures_required
+        self.pairer = PosePairer(diag, missing=("unsigned", "verified attestation") if secure
+                                 else ("missing_pose", "shared pose"))
 
     # -- inputs --------------------------------------------------------------------------------
     def on_feature_msg(self, msg: Any, now_ns: int, topic_agent: str | None = None,

@@ -113,7 +113,7 @@ def load_private_key(path: str | Path) -> Ed25519PrivateKey:
 def _write_private(path: Path, key: Ed25519PrivateKey) -> None:
     pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                             serialization.NoEncryption())
-    tmp = path.with_suffix(".key.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     # O_EXCL + mode 0600 at creation: the key is never readable by others, not even briefly.
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     try:
@@ -188,7 +188,7 @@ class TrustStore:
 
     def save(self, path: str | Path) -> None:
         path = Path(path)
-        tmp = path.with_suffix(".yaml.tmp")
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         tmp.write_text("# v2x_ahd_ros allowlist (public keys only); see v2x-ahd-keys --help\n"
                        + yaml.safe_dump(self.to_dict(), sort_keys=False))
         os.chmod(tmp, 0o644)
@@ -283,17 +283,23 @@ def ensure_keys(keydir: str | Path, agents: Any) -> dict[str, Path]:
     """A key for every ``(name, agent_type)`` of ``agents`` (generated where missing, existing
     ones kept and re-listed in trust.yaml); returns agent -> private key path. The launcher and
     the demo call this so a run is signed without any manual step."""
+    import fcntl
+
     keydir = Path(keydir)
+    _ensure_dir(keydir)
     out: dict[str, Path] = {}
-    for name, agent_type in agents:
-        path = private_key_path(keydir, name)
-        if not path.exists():
-            generate_key(keydir, name, agent_type)
-        else:
-            store = load_trust_or_empty(keydir)
-            key = load_private_key(path)          # also checks the file's permissions
-            if key_id(key) not in store.agents.get(name, TrustedAgent(0)).keys:
-                store.add(name, agent_type_code(agent_type), key.public_key())
-                store.save(trust_path(keydir))
-        out[name] = path
+    # One writer at a time: launchers started together must not lose each other's agents.
+    with open(keydir / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        for name, agent_type in agents:
+            path = private_key_path(keydir, name)
+            if not path.exists():
+                generate_key(keydir, name, agent_type)
+            else:
+                store = load_trust_or_empty(keydir)
+                key = load_private_key(path)          # also checks the file's permissions
+                if key_id(key) not in store.agents.get(name, TrustedAgent(0)).keys:
+                    store.add(name, agent_type_code(agent_type), key.public_key())
+                    store.save(trust_path(keydir))
+            out[name] = path
     return out
