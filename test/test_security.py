@@ -373,3 +373,16 @@ def test_trust_gate_counts_each_refusal(keydir):
     assert lab.payload("cav_1", 1, "points", pts)
     assert any("accept_unsigned is ON" in m for m in logs)
     assert any("no feature value envelopes" in m for m in logs)
+
+
+def test_security_imports_neither_rclpy_nor_torch():
+    import subprocess
+    import sys
+
+    mods = ("v2x_ahd_ros.security", "v2x_ahd_ros.security.gate", "v2x_ahd_ros.tools.keys")
+    code = f"import sys, {', '.join(mods)}; print(' '.join(sorted(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    loaded = set(out.stdout.split())
+    assert "rclpy" not in loaded and "torch" not in loaded

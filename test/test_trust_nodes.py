@@ -305,3 +305,20 @@ def test_garbage_quaternions_are_refused_not_normalized(rig):
     real_cav1(rig, t3)
     rig.pub["cav_0"].publish(ego_msg(rig, t3))
     assert fused_frame(rig, t3) == 2
+
+
+def test_fusion_without_an_allowlist_and_encoder_with_an_open_key_refuse_to_start(tmp_path):
+    ck = make_random_checkpoint(tmp_path / "r.pt")
+    env = ros_test_env(100 + (os.getpid() * 7 + 41) % 100)
+    generate_key(tmp_path / "k", "cav_0")
+    key = tmp_path / "k" / "cav_0.key"
+    key.chmod(0o644)
+    fus = NodeProcess("fusion", {"ego_id": "cav_0", "checkpoint": str(ck), "device": "cpu",
+                                 "accept_unsigned": False}, env, tmp_path)
+    enc = NodeProcess("encoder", {"agent_id": "cav_0", "checkpoint": str(ck), "device": "cpu",
+                                  "signing_key": str(key)}, env, tmp_path)
+    fus.proc.wait(90)
+    enc.proc.wait(90)
+    assert fus.stop() == 2 and "signatures are required" in fus.log(), fus.log()
+    assert enc.stop() == 2 and "too open for a private key" in enc.log(), enc.log()
+    assert "BEGIN PRIVATE KEY" not in enc.log()
