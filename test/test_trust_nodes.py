@@ -322,3 +322,24 @@ def test_fusion_without_an_allowlist_and_encoder_with_an_open_key_refuse_to_star
     assert fus.stop() == 2 and "signatures are required" in fus.log(), fus.log()
     assert enc.stop() == 2 and "too open for a private key" in enc.log(), enc.log()
     assert "BEGIN PRIVATE KEY" not in enc.log()
+
+
+def test_a_flood_on_one_agent_does_not_delay_the_others(rig):
+    """510 badly signed features of cav_2 (each costs the node a signature check) interleaved
+    with three real frames: every real frame is fused with both real agents within 10 s."""
+    n_bad = drops(rig, "bad_signature")
+    t0 = now_stamp()
+    f = fields(rig, "cav_1", t0)
+    f.update(agent_id="cav_2", sequence=10)
+    junk = rig.cav2_signer.sign(fill_feature_msg(CooperativeFeature(), f))
+    junk.payload[0] = (junk.payload[0] + 1) % 256            # breaks the signature
+    for k in range(3):
+        tk = now_stamp()
+        real_cav1(rig, tk)
+        for _ in range(170):
+            rig.pub["cav_2"].publish(junk)
+        rig.pub["cav_0"].publish(ego_msg(rig, tk))
+        assert fused_frame(rig, tk, timeout=10) == 2, k
+    # The subscription keeps the last qos_depth (10) messages per topic: most of the flood is
+    # overwritten in the middleware queue before the node takes it; what it takes is refused.
+    wait_drops(rig, {"bad_signature": n_bad + 20}, "flood refused")
