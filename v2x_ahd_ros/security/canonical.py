@@ -72,8 +72,16 @@ def signed_bytes(msg: Any, kind: int = KIND_FEATURE, digest: bytes | None = None
     """The bytes an Ed25519 signature covers for CooperativeFeature-shaped ``msg``.
 
     ``digest``: SHA-256 of the payload when the caller already has it (else computed from
-    ``msg.payload``). Raises AttributeError/TypeError/ValueError on a message lacking fields.
+    ``msg.payload``). Raises AttributeError/TypeError on a message lacking fields, ValueError on
+    a value the layout cannot carry (e.g. a stride beyond uint32).
     """
+    try:
+        return _signed_bytes(msg, kind, digest)
+    except struct.error as exc:
+        raise ValueError(f"a field is out of range for the signed layout: {exc}") from None
+
+
+def _signed_bytes(msg: Any, kind: int, digest: bytes | None) -> bytes:
     if kind not in KINDS:
         raise ValueError(f"unknown signed kind {kind}")
     payload = payload_bytes(msg.payload)
