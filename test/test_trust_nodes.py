@@ -17,6 +17,7 @@ import time
 import numpy as np
 import pytest
 import torch
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import PointCloud2
@@ -90,7 +91,7 @@ def rig(tmp_path_factory):
     probe = Probe(domain)
     r = type("Rig", (), {})()
     r.enc, r.fus, r.probe, r.procs = enc, fus, probe, (enc, fus)
-    r.runner = runner
+    r.runner, r.enc_env, r.tmp = runner, env, tmp
     r.diag = probe.collect(DiagnosticArray, "/diagnostics")
     r.feat = probe.collect(CooperativeFeature, "/cav_1/feature")
     r.dets = probe.collect(Detection3DArray, "/cav_0/detections")
@@ -343,3 +344,23 @@ def test_a_flood_on_one_agent_does_not_delay_the_others(rig):
     # The subscription keeps the last qos_depth (10) messages per topic: most of the flood is
     # overwritten in the middleware queue before the node takes it; what it takes is refused.
     wait_drops(rig, {"bad_signature": n_bad + 20}, "flood refused")
+
+
+def test_a_restarted_encoder_is_accepted_at_once(rig):
+    """Its sequence restarts at wall-clock microseconds, above every number it used before, so
+    the replay check does not lock it out (a counter restarting at 0 would be 'replayed')."""
+    n_replayed = drops(rig, "replayed")
+    old_seq = rig.feat[-1].sequence
+    assert rig.enc.stop() == 0
+    params = yaml.safe_load(rig.enc.params_file.read_text())["/**/encoder_node"]
+    rig.enc = NodeProcess("encoder", params["ros__parameters"], rig.enc_env, rig.tmp,
+                          namespace="/cav_1")
+    rig.procs = (rig.enc, rig.fus)
+    rig.probe.spin_until(lambda: "ready" in rig.enc.log(), 90, "encoder restarted", rig.procs)
+    rig.probe.spin_for(1.0)                               # discovery of the new publisher
+    t = now_stamp()
+    f = real_cav1(rig, t)
+    assert f.sequence > old_seq
+    rig.pub["cav_0"].publish(ego_msg(rig, t))
+    assert fused_frame(rig, t) == 2
+    assert drops(rig, "replayed") == n_replayed
