@@ -79,6 +79,13 @@
     diagnostics_period_s: 1.0
     # warning throttle: one warning per drop reason per period [0..3600]
     warn_period_s: 2.0
+    # Ed25519 private key of this agent (v2x-ahd-keys generate AGENT; file mode 0600, a looser one
+    # fails configure); empty: publish UNSIGNED (logged as an error), which fusion nodes requiring
+    # signatures refuse
+    signing_key: ""
+    # m; a pose (topic or tf chain) farther from the map origin is refused (position_bound);
+    # quaternions off unit norm by > 1e-3 are refused, never normalized [1..1e+12]
+    max_position_m: 10000000.0
 
 /**/fusion_node:
   ros__parameters:
@@ -96,7 +103,8 @@
     device: auto
     # torch CPU threads (0: torch default) [0..256]
     threads: 1
-    # expected agents (ego included or not); empty = accept every agent whose topic is discovered
+    # expected agents (ego included or not); empty = the trust file's agents (with accept_unsigned
+    # and no trust file: every agent whose topic is discovered)
     agents: [""]
     # topic discovery period [0.001..3600]
     discovery_period_s: 1.0
@@ -130,3 +138,17 @@
     diagnostics_period_s: 1.0
     # warning throttle: one warning per drop reason per period [0..3600]
     warn_period_s: 2.0
+    # allowlist of agent keys (keys/trust.yaml of v2x-ahd-keys --dir keys generate cav_0 ...;
+    # v2x-ahd-launch and the demo make it); required (configure fails without it) unless
+    # accept_unsigned
+    trust_file: ""
+    # lab mode only: believe unsigned input (logged as an error at configure, counted
+    # unsigned_accepted)
+    accept_unsigned: false
+    # a stamp this far behind the agent's newest accepted one is stale [0..3600]
+    replay_window_s: 2.0
+    # a stamp this far behind the node clock is stale (< 0: off, for replayed bags; set e.g. 1.0
+    # on live sensors) [-1..3600]
+    clock_window_s: -1.0
+    # m; a shared pose farther from the map origin is refused (position_bound) [1..1e+12]
+    max_position_m: 10000000.0

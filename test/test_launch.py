@@ -225,7 +225,7 @@ def _pump_until(proc: subprocess.Popen, needle: str, timeout: float
     return lines, thread
 
 
-def test_specs_for_bag(tiny_bag_and_ckpt: tuple[Path, Path]) -> None:
+def test_specs_for_bag(tiny_bag_and_ckpt: tuple[Path, Path], tmp_path: Path) -> None:
     bag, ckpt = tiny_bag_and_ckpt
     specs = node_specs_for_bag(bag, ckpt, mode="late")
     assert [s.label for s in specs] == ["encoder cav_0", "encoder rsu_0", "fusion cav_0"]
@@ -242,12 +242,23 @@ def test_specs_for_bag(tiny_bag_and_ckpt: tuple[Path, Path]) -> None:
     assert "agents:=[cav_0]" in specs[1].command() and "mode:=none" in specs[1].command()
     with pytest.raises(ValueError, match="valid: early, intermediate, late, none"):
         node_specs_for_bag(bag, ckpt, mode="mid")
+    # keys_dir: each agent signs with its own 0600 key, made there; the fusion node verifies
+    # against the trust file listing exactly the launched agents.
+    from v2x_ahd_ros.security import TrustStore
+
+    specs = node_specs_for_bag(bag, ckpt, keys_dir=tmp_path / "keys")
+    keys = [Path(s.params["signing_key"]) for s in specs[:2]]
+    assert [k.name for k in keys] == ["cav_0.key", "rsu_0.key"]
+    assert all(k.is_file() and k.stat().st_mode & 0o777 == 0o600 for k in keys)
+    trust = TrustStore.load(specs[2].params["trust_file"])
+    assert sorted(trust.agents) == ["cav_0", "rsu_0"] and "signing_key" not in specs[2].params
 
 
-def test_launch_cli_real_nodes_sigint_exit_0(tiny_bag_and_ckpt: tuple[Path, Path]) -> None:
+def test_launch_cli_real_nodes_sigint_exit_0(tiny_bag_and_ckpt: tuple[Path, Path],
+                                            tmp_path: Path) -> None:
     bag, ckpt = tiny_bag_and_ckpt
     proc = _launch_cli("--bag", str(bag), "--checkpoint", str(ckpt), "--wait-ready", "150",
-                       domain=_domain(4))
+                       "--keys", str(tmp_path / "keys"), domain=_domain(4))
     lines, pump = _pump_until(proc, "[launch] ready:", 160)
     text = "\n".join(lines)
     assert "[launch] ready: 3 nodes" in text, text
@@ -268,7 +279,7 @@ def test_launch_cli_exits_nonzero_when_a_node_dies(tiny_bag_and_ckpt: tuple[Path
     # --plain: each node loads its checkpoint at start and dies on failure (the managed default,
     # where configure fails instead, is tested in test_lifecycle_nodes.py).
     proc = _launch_cli("--bag", str(bag), "--checkpoint", str(tmp_path / "missing.pt"),
-                       "--plain", domain=_domain(5))
+                       "--plain", "--keys", str(tmp_path / "keys"), domain=_domain(5))
     lines, pump = _pump_until(proc, "[launch] exit codes:", 120)
     try:
         rc = proc.wait(timeout=30)

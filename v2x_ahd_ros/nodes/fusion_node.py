@@ -15,12 +15,17 @@ and an undecodable message is a counted drop, not a crash. Outputs: ``/<ego>/det
 (Detection3DArray, ego sensor frame, the ego sweep's stamp, class ``vehicle``),
 ``/<ego>/markers`` (MarkerArray), ``~/latency_ms`` (sweep stamp -> publish, node clock),
 ``~/agents_fused`` (UInt32), ``~/bytes_received`` (UInt64), ``/diagnostics``.
-The logic is in :class:`v2x_ahd_ros.runtime.fusion_core.FusionCore`.
+The logic is in :class:`v2x_ahd_ros.runtime.fusion_core.FusionCore`; nothing is believed before
+it passed the core's trust gate (``security/gate.py``: signatures against ``trust_file``,
+replay windows, pose plausibility, value envelopes; late/early payloads need the signed
+attestation on ``/<agent>/shared_auth``). Without ``trust_file`` configure fails unless
+``accept_unsigned`` (lab mode, logged as an error).
 
 A managed (lifecycle) node (``nodes.ManagedNode``): configure loads the checkpoint (model,
 warm-up) and makes the core, publishers and subscriptions; only an active node fuses and
 publishes; cleanup releases them and the model. Parameters: ``runtime/params.py``
-``FusionNodeParams`` (declared with descriptors; the changeable ones apply at once).
+``FusionNodeParams`` (declared with descriptors; the changeable ones apply at once; the trust
+settings are read-only, read at configure).
 """
 
 from __future__ import annotations
@@ -77,6 +82,7 @@ class FusionNode(ManagedNode):
         self.diag = Diagnostics(f"fusion {v.ego_id}", self.get_logger().warning,
                                 v.warn_period_s)
         self.core: FusionCore | None = None
+        self.gate: Any = None             # security.gate.TrustGate, built at configure
         from vision_msgs.msg import Detection3D, Detection3DArray, ObjectHypothesisWithPose
 
         self._det_classes = (Detection3DArray, Detection3D, ObjectHypothesisWithPose)
@@ -93,9 +99,18 @@ class FusionNode(ManagedNode):
         from v2x_ahd_ros.runtime.model_runner import ModelRunner
 
         v, ego = self.values, self.values.ego_id
+        from v2x_ahd_ros.security.gate import TrustGate, TrustParams
+
         runner = ModelRunner.from_checkpoint(v.checkpoint, device=v.device,
                                              threads=int(v.threads) or None)
-        self.core = FusionCore(self.params, runner, self.diag)
+        log = self.get_logger()
+        # Raises (configure fails) without a trust file unless accept_unsigned (logged loudly).
+        self.gate = TrustGate(
+            TrustParams(trust_file=v.trust_file, accept_unsigned=v.accept_unsigned,
+                        replay_window_s=v.replay_window_s, clock_window_s=v.clock_window_s,
+                        max_position_m=v.max_position_m),
+            self.diag, runner.envelopes, info=log.info, warn=log.error)
+        self.core = FusionCore(self.params, runner, self.diag, gate=self.gate)
         self.strategy = self.core.strategy
         runner.warmup(self.strategy.ego_warmup)
         arr_cls = self._det_classes[0]
@@ -131,6 +146,7 @@ class FusionNode(ManagedNode):
     def release(self) -> None:
         super().release()
         self.core = None              # the model goes with it
+        self.gate = None
         self._subscribed = set()
 
     # -- subscriptions -------------------------------------------------------------------------
@@ -152,6 +168,10 @@ class FusionNode(ManagedNode):
         if payload.with_pose:
             self.subscription(PoseStamped, f"/{agent}/shared_pose",
                               lambda b, a=agent: self._on_pose(a, b), q, raw=True)
+            from v2x_ahd_ros.security.attest import ATTEST_SUFFIX
+
+            self.subscription(self._feature_class(), f"/{agent}/{ATTEST_SUFFIX}",
+                              lambda b, a=agent: self._on_attestation(a, b), q, raw=True)
 
     @guarded
     def _discover(self) -> None:
@@ -177,18 +197,19 @@ class FusionNode(ManagedNode):
     def _on_feature(self, agent: str, raw: bytes) -> None:
         if self.inactive_input():
             return
-        from v2x_ahd_ros.features import FeatureError, fields_from_msg
-
         msg = self._decode(raw, self._feature_class(), agent, "feature")
         if msg is None:
             return
-        try:
-            fields = fields_from_msg(msg)
-        except FeatureError as exc:
-            self.diag.drop(exc.reason, f"agent '{agent}': {exc}")
+        self._publish(self.core.on_feature_msg(msg, now_ns(self), topic_agent=agent,
+                                               nbytes=len(raw)))
+
+    @guarded
+    def _on_attestation(self, agent: str, raw: bytes) -> None:
+        if self.inactive_input():
             return
-        self._publish(self.core.on_feature(fields, now_ns(self), topic_agent=agent,
-                                           nbytes=len(raw)))
+        msg = self._decode(raw, self._feature_class(), agent, "attestation")
+        if msg is not None:
+            self._publish(self.core.on_attestation(msg, now_ns(self), topic_agent=agent))
 
     @guarded
     def _on_dets(self, agent: str, raw: bytes) -> None:
@@ -215,10 +236,14 @@ class FusionNode(ManagedNode):
             return
         stamp = stamp_ns(msg.header.stamp)
         try:
-            pts, _ = cloud_to_xyzi(msg)
+            pts, stats = cloud_to_xyzi(msg)
         except PointCloudError as exc:
             self.diag.drop("malformed_cloud", f"agent '{agent}': shared cloud at {stamp} ns: {exc}")
             return
+        if stats.nonfinite_intensity:
+            self.diag.note("nonfinite_intensity", f"agent '{agent}': shared cloud at {stamp} ns: "
+                                                  f"{stats.nonfinite_intensity} NaN/Inf "
+                                                  "intensities set to 0")
         self._publish(self.core.on_points(agent, stamp, pts, len(raw), now_ns(self),
                                           msg.header.frame_id))
 
@@ -227,7 +252,7 @@ class FusionNode(ManagedNode):
         if self.inactive_input():
             return
         msg = self._decode(raw, PoseStamped, agent, "shared pose")
-        if msg is None:
+        if msg is None or not self.gate.pose(msg.pose, f"shared pose of agent '{agent}'"):
             return
         try:
             T = pose_to_matrix(msg.pose)

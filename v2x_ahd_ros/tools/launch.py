@@ -11,6 +11,11 @@ loads its checkpoint; in parallel) and activate over the lifecycle services
 (``tools/lifecycle.py``); a node whose configure fails stops the launch, naming it. ``--plain``:
 each node configures and activates itself at start (``autostart:=true``), no services used.
 
+Keys (``--keys DIR``, default ``./keys``): every launched agent signs with its key there
+(``signing_key``; generated with ``security.keys.ensure_keys`` when missing, mode 0600) and the
+fusion nodes verify against ``DIR/trust.yaml`` (``trust_file``): the shipped config requires
+signatures.
+
 Shutdown (SIGINT/SIGTERM to the launcher, or :meth:`Launcher.stop`): SIGINT to every child, wait
 ``grace`` seconds, then SIGTERM, then SIGKILL (this package's nodes first get SIGUSR1, which
 makes them print all threads' tracebacks: a hang at shutdown shows where it is). A child that
@@ -366,7 +371,8 @@ def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequenc
                        only_agents: Sequence[str] | None = None,
                        encoder_params: dict[str, Any] | None = None,
                        fusion_params: dict[str, Any] | None = None,
-                       managed: bool = True) -> list[NodeSpec]:
+                       managed: bool = True,
+                       keys_dir: str | Path | None = None) -> list[NodeSpec]:
     """Encoder per agent of the bag's agent list + fusion node per ego (default: first vehicle).
 
     ``only_agents`` restricts the agents launched (the egos are always among them; a strategy
@@ -375,6 +381,8 @@ def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequenc
     mode, checkpoint``; fusion ``ego_id, mode, checkpoint, agents``; plus the extra dicts.
     ``managed``: the nodes wait unconfigured for :meth:`Launcher.bring_up` (``autostart``
     false); otherwise they bring themselves up (plain mode).
+    ``keys_dir``: every launched agent gets a key there (generated when missing) and signs with
+    it (``signing_key``); the fusion nodes verify against its ``trust.yaml`` (``trust_file``).
     """
     from v2x_ahd_ros.bag.reader import BagReader
 
@@ -396,6 +404,14 @@ def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequenc
         names = [a.name for a in agents]
     ckpt = str(Path(checkpoint).resolve())
     pfile = None if params_file is None else Path(params_file).resolve()
+    keys: dict[str, Any] = {}
+    trust: dict[str, Any] = {}
+    if keys_dir is not None:
+        from v2x_ahd_ros.security.keys import ensure_keys, trust_path
+
+        keys = {n: {"signing_key": str(k.resolve())} for n, k in ensure_keys(
+            keys_dir, [(a.name, int(a.agent_type)) for a in agents]).items()}
+        trust = {"trust_file": str(trust_path(keys_dir).resolve())}
     specs = []
     for a in agents:
         specs.append(NodeSpec(
@@ -403,14 +419,15 @@ def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequenc
             node_name="encoder_node", params_file=pfile,
             params={"agent_id": a.name, "agent_type": int(a.agent_type),
                     "sensor_height": float(a.sensor_height), "mode": mode,
-                    "checkpoint": ckpt, "autostart": not managed, **(encoder_params or {})},
+                    "checkpoint": ckpt, "autostart": not managed, **keys.get(a.name, {}),
+                    **(encoder_params or {})},
             subscribes=(a.points_topic,), managed=managed))
     for ego in egos:
         specs.append(NodeSpec(
             label=f"fusion {ego}", module=FUSION_MODULE, namespace=f"/{ego}",
             node_name="fusion_node", params_file=pfile,
             params={"ego_id": ego, "mode": mode, "checkpoint": ckpt, "agents": names,
-                    "autostart": not managed, **(fusion_params or {})},
+                    "autostart": not managed, **trust, **(fusion_params or {})},
             managed=managed,
             publishes=(f"/{ego}/detections",),
             listens_to=tuple(f"encoder {n}" for n in names)))
@@ -429,6 +446,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params", type=Path, default=default_params if default_params.is_file()
                    else None, help="ROS parameter file for all nodes (default config/nodes.yaml)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: env)")
+    p.add_argument("--keys", type=Path, default=Path("keys"),
+                   help="key directory: each agent signs with its key there, generated when "
+                        "missing (v2x-ahd-keys); the fusion nodes verify against its trust.yaml "
+                        "(default: ./keys)")
     p.add_argument("--wait-ready", type=float, nargs="?", const=120.0, default=None, metavar="S",
                    help="wait (up to S s, default 120) until every node's topics exist, then "
                         "print 'ready'; exit non-zero if they do not come up")
@@ -458,8 +479,9 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     try:
         specs = node_specs_for_bag(args.bag, args.checkpoint, egos=args.egos, mode=args.mode,
-                                   params_file=args.params, managed=not args.plain)
-    except (OSError, ValueError, RuntimeError) as e:
+                                   params_file=args.params, managed=not args.plain,
+                                   keys_dir=args.keys)
+    except (OSError, ValueError, RuntimeError) as e:      # KeyFileError is a ValueError
         print(f"v2x-ahd-launch: {e}", file=sys.stderr)
         return 2
     stop = threading.Event()
