@@ -27,6 +27,8 @@ NO_ROS = [
     "v2x_ahd_ros.runtime.fusion_core",
     "v2x_ahd_ros.runtime.model_runner",
     "v2x_ahd_ros.runtime.profiling",
+    "v2x_ahd_ros.runtime.params",
+    "v2x_ahd_ros.security.gate",
 ]
 NO_TORCH = [
     "v2x_ahd_ros.config",
@@ -43,6 +45,9 @@ NO_TORCH = [
     "v2x_ahd_ros.runtime.fusion_core",
     # Box post-processing is numpy (torch only for torch inputs).
     "v2x_ahd_ros.model.postprocess",
+    # The parameter schema and the trust gate (signatures, allowlist, plausibility).
+    "v2x_ahd_ros.runtime.params",
+    "v2x_ahd_ros.security.gate",
 ]
 
 
