@@ -67,6 +67,12 @@ def test_demo_end_to_end(tiny_scenario: tuple[Path, Path], tmp_path: Path) -> No
     assert len(pics) == 2 and all(p.stat().st_size > 10_000 for p in pics)
     assert (out / "detections" / "metadata.yaml").is_file()
     assert set(s["exit_codes"].values()) == {0}, s["exit_codes"]
+    # Every agent signed with its own 0600 key under <out>/keys and the fusion node required
+    # signatures (no lab mode): the frames above were fused from verified features only.
+    keys = sorted(out.glob("keys/*.key"))
+    assert [k.stem for k in keys] == ["cav_0", "cav_1", "rsu_0"]
+    assert all(k.stat().st_mode & 0o777 == 0o600 for k in keys)
+    assert (out / "keys" / "trust.yaml").is_file() and "accept_unsigned is ON" not in text
     # The recorded detections bag is what the AP was computed from: one message per sweep.
     from v2x_ahd_ros.bag.reader import BagReader
 
