@@ -173,7 +173,8 @@ def test_launcher_drives_lifecycle_or_plain(tiny_bag, managed: bool) -> None:
     domain = 100 + (os.getpid() * 7 + (73 if managed else 79)) % 100
     env = _join(domain)
     specs = node_specs_for_bag(bag, ck, encoder_params={"device": "cpu"},
-                               fusion_params={"device": "cpu"}, managed=managed)
+                               fusion_params={"device": "cpu"}, managed=managed,
+                               keys_dir=bag.parent / "keys")     # signed, as the launcher
     assert all(s.params["autostart"] is (not managed) for s in specs)
     lines: list[str] = []
     lock = threading.Lock()

@@ -21,7 +21,11 @@ Publishes the payload of its cooperation strategy (``mode``; ``v2x_ahd_ros.strat
   ``/<agent>/shared_pose``;
 * early: ``/<agent>/shared_points`` (PointCloud2, sensor frame) + ``/<agent>/shared_pose``;
 
-plus ``~/processing_time_ms`` (std_msgs/Float64) and ``/diagnostics`` (drop counters).
+signed with the agent's ``signing_key`` (loaded at configure; ``v2x_ahd_ros.security``): a
+feature carries its signature, a late/early payload gets a signed attestation on
+``/<agent>/shared_auth``. Poses (topic or tf chain) with a quaternion off unit norm or a position
+beyond ``max_position_m`` are refused. Also published: ``~/processing_time_ms``
+(std_msgs/Float64) and ``/diagnostics`` (drop counters).
 All the logic is in :class:`v2x_ahd_ros.runtime.encoder_core.EncoderCore`; this file only
 converts between messages and the core (one converter per payload kind).
 
@@ -36,6 +40,7 @@ import sys
 import time
 from typing import Any
 
+import numpy as np
 from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Float64
@@ -56,6 +61,7 @@ from v2x_ahd_ros.pointcloud import PointCloudError, cloud_to_xyzi, xyzi_to_cloud
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
 from v2x_ahd_ros.runtime.encoder_core import EncoderCore, EncoderOutput, EncoderParams
 from v2x_ahd_ros.runtime.params import EncoderNodeParams
+from v2x_ahd_ros.security.plausibility import PlausibilityError, check_pose
 from v2x_ahd_ros.strategy import get_strategy
 from v2x_ahd_ros.tf import TfBuffer, TfError
 
@@ -84,6 +90,8 @@ class EncoderNode(ManagedNode):
             pose_wait_s=v.pose_wait_s, future_tolerance_s=v.future_tolerance_s)
         self.diag = Diagnostics(v.agent_id, self.get_logger().warning, v.warn_period_s)
         self.core: EncoderCore | None = None
+        self.signer: Any = None          # security.verify.Signer, loaded at configure
+        self.pub_auth: Any = None        # late/early: the signed attestations
         self.tf: TfBuffer | None = None
         self._tf_listener: Any = None
         self._tf_waiting: dict[int, tuple[float, str, str]] = {}   # stamp -> (since, why, text)
@@ -98,6 +106,8 @@ class EncoderNode(ManagedNode):
     # -- lifecycle ------------------------------------------------------------------------------
     def build(self) -> str:
         v, agent = self.values, self.values.agent_id
+        # The key first: a missing or too open key file fails configure before the model loads.
+        self.signer = self._signer(agent)
         runner = None
         if self.strategy.agent_needs_model:
             from v2x_ahd_ros.runtime.model_runner import ModelRunner
@@ -121,6 +131,11 @@ class EncoderNode(ManagedNode):
         if payload.with_pose:
             self.pub_pose = self.publisher(PoseStamped, v.shared_pose_topic
                                            or f"/{agent}/shared_pose", out_q)
+            if self.signer is not None:
+                from v2x_ahd_ros.security.attest import ATTEST_SUFFIX
+
+                self.pub_auth = self.publisher(self._feature_class(), f"/{agent}/{ATTEST_SUFFIX}",
+                                               out_q)
         self.pub_time = self.publisher(Float64, "~/processing_time_ms", 10)
         from diagnostic_msgs.msg import DiagnosticArray
 
@@ -150,9 +165,22 @@ class EncoderNode(ManagedNode):
                                f"model {mid}, pose from {pose}")
         return f"mode {v.mode}, model {mid}, device {dev}"
 
+    def _signer(self, agent: str) -> Any:
+        """The agent's Signer (key file 0600), or None (unsigned, logged as an error)."""
+        if not self.values.signing_key:
+            self.get_logger().error(f"!!! no signing_key: '{agent}' publishes UNSIGNED data, "
+                                    "which fusion nodes requiring signatures refuse !!!")
+            return None
+        from v2x_ahd_ros.security.verify import Signer
+
+        signer = Signer.from_file(self.values.signing_key, agent)
+        self.get_logger().info(f"signing as '{agent}' with key {signer.key_id}")
+        return signer
+
     def release(self) -> None:
         super().release()
         self.core = None             # the model goes with it
+        self.signer, self.pub_auth = None, None
         self.tf, self._tf_listener = None, None
         self._tf_waiting.clear()
 
@@ -192,6 +220,12 @@ class EncoderNode(ManagedNode):
                 self._tf_waiting[stamp] = (since, exc.reason, str(exc))
             return False
         self._tf_waiting.pop(stamp, None)
+        d = float(np.linalg.norm(T[:3, 3]))
+        if not d <= self.values.max_position_m:     # the cloud goes on to missing_pose
+            self.diag.drop("position_bound", f"{self.params.agent_id}: tf pose at {stamp} ns is "
+                                             f"{d:.4g} m from the map origin, beyond "
+                                             f"{self.values.max_position_m:g} m")
+            return True
         self._publish(self.core.on_pose(stamp, T, now_ns(self)))
         return True
 
@@ -214,6 +248,12 @@ class EncoderNode(ManagedNode):
         if frame_id and frame_id != self.params.world_frame_id:
             self.diag.drop("pose_frame", f"{self.params.agent_id}: pose at {stamp} ns is in "
                                          f"'{frame_id}', expected '{self.params.world_frame_id}'")
+            return
+        try:        # refused, never normalized: (1e-9, 0, 0, 1e-9) is not a rotation
+            check_pose(msg.pose, max_position_m=self.values.max_position_m,
+                       what=f"{self.params.agent_id}: pose at {stamp} ns")
+        except PlausibilityError as exc:
+            self.diag.drop(exc.reason, str(exc))
             return
         try:
             T = pose_to_matrix(msg.pose)
@@ -259,7 +299,8 @@ class EncoderNode(ManagedNode):
     def _feature_msg(self, o: EncoderOutput) -> Any:
         from v2x_ahd_ros.features import fill_feature_msg
 
-        return fill_feature_msg(self._feature_cls(), o.feature)
+        msg = fill_feature_msg(self._feature_cls(), o.feature)
+        return self.signer.sign(msg) if self.signer is not None else msg
 
     def _detections_msg(self, o: EncoderOutput) -> Any:
         from v2x_ahd_ros.bag.detections import fill_detection_array
@@ -284,7 +325,15 @@ class EncoderNode(ManagedNode):
 
     def _publish(self, outputs: list[EncoderOutput]) -> None:
         for o in outputs:
-            self.pub_out.publish(self._to_msg(o))
+            msg = self._to_msg(o)
+            if self.pub_auth is not None:      # late/early: the signed companion attestation
+                from v2x_ahd_ros.security.attest import attest_payload
+
+                self.pub_auth.publish(attest_payload(
+                    self._feature_cls(), msg, self.strategy.payload.kind, self.signer,
+                    agent_type=self.params.agent_type, sequence=o.sequence,
+                    T_map_sensor=o.T_map_sensor, world_frame_id=self.params.world_frame_id))
+            self.pub_out.publish(msg)
             if self.pub_pose is not None:
                 sec, nsec = divmod(o.stamp_ns, 1_000_000_000)
                 ps = PoseStamped()

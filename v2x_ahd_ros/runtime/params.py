@@ -15,7 +15,8 @@ values); a parameter that a runtime core also has takes its default from the cor
   unknown nodes and keys, wrong types, values outside the range or the allowed values.
 
 Read-only: a change at run time would be unsafe or ignored (identity, model, topics, QoS,
-timers). The others are applied by the node's parameter callback to its core at once.
+timers; keys and trust settings, loaded at configure). The others are applied by the node's
+parameter callback to its core at once.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ from typing import Any
 
 from v2x_ahd_ros.runtime.encoder_core import EncoderParams
 from v2x_ahd_ros.runtime.fusion_core import FusionParams
+from v2x_ahd_ros.security.gate import TrustParams
+from v2x_ahd_ros.security.plausibility import MAX_POSITION_M
 from v2x_ahd_ros.strategy import available_strategies
 
 __all__ = ["BUILTIN_PARAMS", "EncoderNodeParams", "FusionNodeParams", "ParamSpec", "SCHEMAS",
@@ -88,6 +91,9 @@ MODES = tuple(available_strategies())
 _DEVICE = "`auto` (CUDA when available) | `cpu` | `cuda` | `cuda:N`"
 _PERIOD = (0.001, 3600.0)
 _DEPTH = (1, 10000)
+_POSITION = (1.0, 1e12)
+# The fusion node's trust gate (security/gate.py) owns the trust defaults.
+_TRUST = TrustParams()
 
 
 @dataclass
@@ -152,6 +158,14 @@ class EncoderNodeParams:
     diagnostics_period_s: float = param(1.0, "`/diagnostics` period", range=_PERIOD)
     warn_period_s: float = param(2.0, "warning throttle: one warning per drop reason per period",
                                  range=(0.0, 3600.0))
+    signing_key: str = param("", "Ed25519 private key of this agent (`v2x-ahd-keys generate "
+                                 "AGENT`; file mode 0600, a looser one fails configure); empty: "
+                                 "publish UNSIGNED (logged as an error), which fusion nodes "
+                                 "requiring signatures refuse")
+    max_position_m: float = param(MAX_POSITION_M, "m; a pose (topic or tf chain) farther from "
+                                                  "the map origin is refused (`position_bound`); "
+                                                  "quaternions off unit norm by > 1e-3 are "
+                                                  "refused, never normalized", range=_POSITION)
 
 
 @dataclass
@@ -169,7 +183,9 @@ class FusionNodeParams:
     device: str = param("auto", f"torch device: {_DEVICE}")
     threads: int = param(1, "torch CPU threads (0: torch default)", range=(0, 256))
     agents: list[str] = core_param(FusionParams, "agents", "expected agents (ego included or "
-                                   "not); empty = accept every agent whose topic is discovered")
+                                   "not); empty = the trust file's agents (with "
+                                   "`accept_unsigned` and no trust file: every agent whose "
+                                   "topic is discovered)")
     discovery_period_s: float = param(1.0, "topic discovery period", range=_PERIOD)
     wait_s: float = core_param(FusionParams, "wait_s", "wait this long after the ego's own "
                                "input for the others", read_only=False, range=(0.0, 60.0))
@@ -198,6 +214,21 @@ class FusionNodeParams:
     diagnostics_period_s: float = param(1.0, "`/diagnostics` period", range=_PERIOD)
     warn_period_s: float = param(2.0, "warning throttle: one warning per drop reason per period",
                                  range=(0.0, 3600.0))
+    # Trust (security/gate.py, docs/nodes.md "Trust"): signatures are required by default.
+    trust_file: str = param(_TRUST.trust_file, "allowlist of agent keys (`keys/trust.yaml` of "
+                            "`v2x-ahd-keys --dir keys generate cav_0 ...`; v2x-ahd-launch and "
+                            "the demo make it); required (configure fails without it) unless "
+                            "`accept_unsigned`")
+    accept_unsigned: bool = param(_TRUST.accept_unsigned, "lab mode only: believe unsigned "
+                                  "input (logged as an error at configure, counted "
+                                  "`unsigned_accepted`)")
+    replay_window_s: float = param(_TRUST.replay_window_s, "a stamp this far behind the agent's "
+                                   "newest accepted one is `stale`", range=(0.0, 3600.0))
+    clock_window_s: float = param(_TRUST.clock_window_s, "a stamp this far behind the node clock "
+                                  "is `stale` (< 0: off, for replayed bags; set e.g. 1.0 on live "
+                                  "sensors)", range=(-1.0, 3600.0))
+    max_position_m: float = param(_TRUST.max_position_m, "m; a shared pose farther from the map "
+                                  "origin is refused (`position_bound`)", range=_POSITION)
 
 
 SCHEMAS: dict[str, type] = {"encoder_node": EncoderNodeParams, "fusion_node": FusionNodeParams}
