@@ -170,14 +170,7 @@ def _windows(sensor: SensorModel, origin: np.ndarray, yaw: float, cxy: np.ndarra
     inside = d <= rad + 0.05
     az = np.arctan2(rel[:, 1], rel[:, 0]) - yaw
     half = np.where(inside, np.pi, np.arcsin(np.clip(rad / np.maximum(d, 1e-9), 0, 1)))
-    j0 = np.floor((az - half + np.pi) / res).astype(np.int64) - 1
     ncol = np.minimum(np.ceil(2 * half / res).astype(np.int64) + 3, n_az)
-    if sensor.elevation_table is not None:
-        # Beams with azimuth offsets see a column's primitive from neighbouring columns.
-        extra = int(np.ceil(np.abs(sensor.beam_azimuth_offsets()).max() / res))
-        if extra:
-            j0 = j0 - extra
-            ncol = np.minimum(ncol + 2 * extra, n_az)
     el = sensor.elevations()
     dmin, dmax = np.maximum(d - rad, 0.05), d + rad
     lo = np.minimum(np.arctan2(z0 - origin[2], dmin), np.arctan2(z0 - origin[2], dmax))
@@ -191,17 +184,43 @@ def _windows(sensor: SensorModel, origin: np.ndarray, yaw: float, cxy: np.ndarra
     else:   # non-uniform table: one beam of margin on each side
         b0 = np.maximum(np.searchsorted(el, lo) - 1, 0)
         b1 = np.minimum(np.searchsorted(el, hi, side="right") + 1, len(el))
-    nb = np.maximum(b1 - b0, 0)
-    nb[d - rad > sensor.max_range] = 0
-    cnt = ncol * nb
-    total = int(cnt.sum())
-    if total == 0:
+    far = d - rad > sensor.max_range
+    rays, prims = [], []
+    # Beams with an azimuth offset fire ahead of / behind their column: each group of beams
+    # sharing an offset gets the primitive's column window shifted by that offset (rather than
+    # every beam scanning a window widened by the largest offset).
+    for off, beams in _beam_groups(sensor):
+        j0 = np.floor((az - off - half + np.pi) / res).astype(np.int64) - 1
+        g0 = np.searchsorted(beams, b0)
+        nb = np.maximum(np.searchsorted(beams, b1) - g0, 0)
+        nb[far] = 0
+        cnt = ncol * nb
+        total = int(cnt.sum())
+        if total == 0:
+            continue
+        prim = np.repeat(np.arange(k), cnt)
+        q = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        col = (j0[prim] + q // nb[prim]) % n_az
+        beam = beams[g0[prim] + q % nb[prim]]
+        rays.append(beam * n_az + col)
+        prims.append(prim)
+    if not rays:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    prim = np.repeat(np.arange(k), cnt)
-    q = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    col = (j0[prim] + q // nb[prim]) % n_az
-    beam = b0[prim] + q % nb[prim]
-    return beam * n_az + col, prim
+    if len(rays) == 1:
+        return rays[0], prims[0]
+    return np.concatenate(rays), np.concatenate(prims)
+
+
+@lru_cache(maxsize=32)
+def _beam_groups(sensor: SensorModel) -> tuple[tuple[float, np.ndarray], ...]:
+    """(azimuth offset in rad, ring indices ascending) per distinct beam offset."""
+    offs = sensor.beam_azimuth_offsets()
+    out = []
+    for off in np.unique(offs):
+        beams = np.flatnonzero(offs == off).astype(np.int64)
+        beams.setflags(write=False)
+        out.append((float(off), beams))
+    return tuple(out)
 
 
 def _box_local(o: np.ndarray, d: np.ndarray, b: np.ndarray
