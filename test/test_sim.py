@@ -366,11 +366,12 @@ def test_vehicle_parts_per_class_and_materials() -> None:
 
     for k in range(4):   # every vehicle: paint, glass, tyres, two plates, lamps
         m = mats(k)
-        assert {M.GLASS, M.TYRE, M.PLATE, M.LIGHT} <= set(m) and m.count(M.PLATE) == 2
+        assert {M.GLASS, M.TYRE, M.PLATE, M.LIGHT} <= set(m) and n_part(k, "plate") == 2
         assert M.CAR_PAINT in m or M.METAL in m
     assert n_part(0, "wheel") == 4 and n_part(3, "wheel") == 4 and n_part(2, "wheel") >= 6
-    assert n_part(2, "cargo") == 1 and mats(2)[[*parts.part[parts.owner == 2]].index(
-        PART_NAMES.index("cargo"))] == M.METAL
+    # a cargo box or an open load bed (floor, side boards): metal either way
+    cargo = (parts.owner == 2) & (parts.part == PART_NAMES.index("cargo"))
+    assert n_part(2, "cargo") in (1, 5) and (parts.mat[cargo] == M.METAL).all()
     assert n_part(3, "pillar") >= 3                              # bus window band
     assert {M.CLOTHING, M.SKIN} <= set(mats(4)) and M.TYRE not in mats(4)
     assert mats(5).count(M.TYRE) == 2 and M.SKIN in mats(5)

@@ -93,7 +93,7 @@ MATERIALS: dict[Material, MaterialProps] = {
     Material.FOLIAGE: MaterialProps(0.22, 0.06, 0.45, 0.3, 0.35, 0.05),
     Material.BARK: MaterialProps(0.15, 0.04, 0.25, 0.5),
     # Clear coat: a narrow mirror lobe; most cars are dark, a few white (large spread).
-    Material.CAR_PAINT: MaterialProps(0.045, 0.045, 0.30, 6.0, 0.0, 0.02, 1.0),
+    Material.CAR_PAINT: MaterialProps(0.09, 0.09, 0.30, 6.0, 0.0, 0.02, 1.0),
     # Windows: most rays go through (to the seats or the far side) or mirror away (3 in 4);
     # the rest return, dark (KITTI's cars are dense at window height too, ~85 % zero there).
     Material.GLASS: MaterialProps(0.03, 0.01, 0.30, 8.0, 0.60, 0.35, 1.0),

@@ -274,8 +274,48 @@ def fit_ground_plane(boxes: np.ndarray, fallback_z: float) -> PlaneGround:
     return PlaneGround(float(a), float(b), float(c), boxes[:, :2].copy(), res)
 
 
+def local_ground_heights(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(K,) the real road height beside each labelled box, from the sweep itself: the mode (5 cm
+    bins) of z of the points 0.3-3 m outside the box footprint within 0.4 m of the box bottom;
+    the box bottom where fewer than 8 such points exist (far or hidden objects)."""
+    out = boxes[:, 2] - boxes[:, 5] / 2 if len(boxes) else np.zeros(0)
+    out = out.astype(np.float64).copy()
+    xyz = points[:, :3].astype(np.float64)
+    for k, b in enumerate(boxes):            # tens of boxes per sweep
+        near = np.abs(xyz[:, :2] - b[:2]).max(axis=1) < 0.5 * max(b[3], b[4]) + 3.0
+        p = xyz[near]
+        d = p - b[:3]
+        c, s = np.cos(b[6]), np.sin(b[6])
+        u = np.abs(c * d[:, 0] + s * d[:, 1]) - b[3] / 2
+        v = np.abs(-s * d[:, 0] + c * d[:, 1]) - b[4] / 2
+        ring = np.maximum(u, v)
+        z = p[(ring > 0.3) & (ring < 3.0) & (np.abs(p[:, 2] - out[k]) < 0.4), 2]
+        if len(z) >= 8:
+            h, e = np.histogram(z, bins=np.arange(z.min(), z.max() + 0.05, 0.05))
+            out[k] = e[np.argmax(h)] + 0.025
+    return out
+
+
+def real_ground(sw: RealSweep) -> PlaneGround:
+    """The real road of a sweep for the per-object casts: a plane through the road heights
+    measured beside every labelled object and under the sensor (the 4-12 m mode), with smooth
+    local corrections to each; a sloped or cambered real road neither buries a car's wheels nor
+    hides the road points a beam puts inside a far car's box."""
+    z0 = ground_height(sw.points)
+    gz = local_ground_heights(sw.points, sw.boxes) if len(sw.boxes) else np.zeros(0)
+    xy = np.vstack([np.zeros((1, 2)), sw.boxes[:, :2]]) if len(sw.boxes) else np.zeros((1, 2))
+    z = np.concatenate([[z0], gz])
+    if len(z) >= 4:
+        A = np.column_stack([xy, np.ones(len(z))])
+        a, b, c = np.linalg.lstsq(A, z, rcond=None)[0]
+    else:
+        a, b, c = 0.0, 0.0, float(z0)
+    res = z - (a * xy[:, 0] + b * xy[:, 1] + c)
+    return PlaneGround(float(a), float(b), float(c), xy.copy(), res)
+
+
 def object_measures(sweeps: Sequence[RealSweep], sensor: SensorModel, dataset: str,
-                    *, flat_height: float | None, n_draws: int = 3, seed: int = 0
+                    *, n_draws: int = 6, seed: int = 0
                     ) -> list[Measure]:
     """Per labelled vehicle: real vs. simulated points inside its box (+-35 %)."""
     vehicle_cls = VEHICLE_CLASSES[dataset]
@@ -285,10 +325,7 @@ def object_measures(sweeps: Sequence[RealSweep], sensor: SensorModel, dataset: s
         sel = [i for i, c in enumerate(sw.classes) if c in vehicle_cls]
         if not sel:
             continue
-        if flat_height is not None:
-            ground = PlaneGround(0.0, 0.0, -flat_height)
-        else:
-            ground = fit_ground_plane(sw.boxes, ground_height(sw.points))
+        ground = real_ground(sw)
         real_in = points_in_boxes(sw.points[:, :3].astype(np.float64), sw.boxes[sel])
         counts = np.zeros(len(sel))
         for _ in range(n_draws):
@@ -367,8 +404,7 @@ def report(root: str | Path, *, sensor: str | None = None, n_sim: int = 8,
     sen = PRESETS[name]
     lines = [f"realism: {len(sweeps)} real {dataset} sweeps from {root}, preset {name} at "
              f"{sen.mount_height:.2f} m, {n_sim} simulated street sweeps"]
-    ms = object_measures(sweeps, sen, dataset,
-                         flat_height=sen.mount_height if dataset == "kitti" else None, seed=seed)
+    ms = object_measures(sweeps, sen, dataset, seed=seed)
     real, sim = SweepStats(), SweepStats()
     vc = VEHICLE_CLASSES[dataset]
     per_real = []

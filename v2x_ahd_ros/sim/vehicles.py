@@ -72,6 +72,10 @@ PART_NAMES = ("body", "glass", "roof", "interior", "wheel", "plate", "light", "c
 _P = {n: i for i, n in enumerate(PART_NAMES)}
 
 _PAINT = {Material.CAR_PAINT, Material.METAL}
+# Seats and dashboards are dark upholstery and plastics, and are seen through glass twice
+# (tinted side windows pass ~50-80 % each way): ~0.3x clothing's reflectance as the sensor sees
+# them. Far cars show it: KITTI returns almost nothing above the belt line beyond ~40 m.
+_SEATS = 0.3
 
 
 @dataclass
@@ -165,7 +169,7 @@ def _car(b: _Builder, L: float, W: float, H: float, rng: np.random.Generator, pa
         b.add("roof", Material.CAR_PAINT, x_split, L / 2 - 0.75, -Wb + 0.05, Wb - 0.05, H - 0.12,
               H, paint)
         b.add("interior", Material.CLOTHING, x_split + 0.1, L / 2 - 0.8, -Wb + 0.25, Wb - 0.25,
-              hb - 0.05, hb + 0.4)
+              hb - 0.05, hb + 0.4, _SEATS)
     else:
         cl = L * float(rng.uniform(0.46, 0.54))
         cx = -L * float(rng.uniform(0.0, 0.06))
@@ -174,13 +178,17 @@ def _car(b: _Builder, L: float, W: float, H: float, rng: np.random.Generator, pa
         b.add("roof", Material.CAR_PAINT, cx - cl / 2 + 0.2, cx + cl / 2 - 0.25, -Wb + 0.12,
               Wb - 0.12, H - 0.06, H, paint)
         b.add("interior", Material.CLOTHING, cx - cl / 2 + 0.25, cx + cl / 2 - 0.3, -Wb + 0.25,
-              Wb - 0.25, hb - 0.05, hb + 0.32)
-    _ends(b, L, W, gc + 0.3, hb - 0.25, hb - 0.1, 0.28, 0.12)
+              Wb - 0.25, hb - 0.05, hb + 0.32, _SEATS)
+    # Lamp clusters (head / tail lamps with their reflex reflectors) are 0.4-0.6 m wide and
+    # 0.15-0.25 m tall on today's cars: the bright returns of a car's ends.
+    _ends(b, L, W, gc + 0.3, hb - 0.25, hb - 0.1, float(rng.uniform(0.4, 0.6)),
+          float(rng.uniform(0.15, 0.25)))
 
 
 def _truck(b: _Builder, L: float, W: float, H: float, rng: np.random.Generator,
            paint: float) -> None:
-    r = float(rng.uniform(0.47, 0.53))
+    # Light trucks (under 7.5 m) run on 16-17.5 inch wheels, heavy ones on 22.5 inch.
+    r = float(rng.uniform(0.36, 0.42) if L < 7.5 else rng.uniform(0.47, 0.53))
     lc = float(rng.uniform(1.9, 2.4))                  # cab length
     hc = min(H, float(rng.uniform(2.6, 3.1)))          # cab height
     axles = [L / 2 - 1.25, -L / 2 + 1.6] + ([-L / 2 + 2.95] if L > 8.0 else [])
@@ -192,10 +200,25 @@ def _truck(b: _Builder, L: float, W: float, H: float, rng: np.random.Generator,
           hc - 0.3)
     b.add("roof", Material.CAR_PAINT, x_cab + 0.1, Lb - 0.1, -Wb + 0.04, Wb - 0.04, hc - 0.3, hc,
           paint)
-    b.add("interior", Material.CLOTHING, x_cab + 0.25, Lb - 0.5, -Wb + 0.3, Wb - 0.3, 1.6, 2.05)
+    b.add("interior", Material.CLOTHING, x_cab + 0.25, Lb - 0.5, -Wb + 0.3, Wb - 0.3, 1.6, 2.05,
+          _SEATS)
     cargo_paint = float(np.clip(paint * rng.uniform(0.8, 2.5), 0.2, 4.0))
-    b.add("cargo", Material.METAL, -Lb, x_cab - 0.2, -Wb, Wb, 1.05, H, cargo_paint)
+    # Many trucks carry no box: flatbeds, drop-side and tipper bodies, pickups (most light
+    # trucks, fewer heavy ones). Their load bed is a floor with low side boards, open above.
+    if rng.random() < (0.6 if L < 7.5 else 0.3):
+        z_bed, z_side = 1.05, 1.05 + float(rng.uniform(0.3, 0.6))
+        x0, x1 = -Lb, x_cab - 0.2
+        b.add("cargo", Material.METAL, x0, x1, -Wb, Wb, z_bed - 0.08, z_bed, cargo_paint)
+        b.mirror_y("cargo", Material.METAL, x0, x1, Wb - 0.025, 0.05, z_bed, z_side, cargo_paint)
+        b.add("cargo", Material.METAL, x0, x0 + 0.05, -Wb, Wb, z_bed, z_side, cargo_paint)
+        b.add("cargo", Material.METAL, x1 - 0.05, x1, -Wb, Wb, z_bed, H - 0.3, cargo_paint)
+    else:
+        b.add("cargo", Material.METAL, -Lb, x_cab - 0.2, -Wb, Wb, 1.05, H, cargo_paint)
     b.add("chassis", Material.METAL, -Lb + 0.3, x_cab, -Wb + 0.35, Wb - 0.35, 0.55, 1.05)
+    # Retro-reflective contour tape along the load bed's sides and rear (required on trucks in
+    # the EU (ECE R48) and China (GB 7258)): a 5 cm band standing proud of the body.
+    b.mirror_y("light", Material.PLATE, -Lb + 0.1, x_cab - 0.3, Wb + 0.01, 0.02, 1.08, 1.13)
+    b.add("light", Material.PLATE, -L / 2, -Lb, -Wb + 0.1, Wb - 0.1, 1.08, 1.13)
     _ends(b, L, W, 0.55, 0.75, 0.9, 0.25, 0.15)
 
 
@@ -209,7 +232,7 @@ def _bus(b: _Builder, L: float, W: float, H: float, rng: np.random.Generator,
     b.add("glass", Material.GLASS, -Lb + 0.02, Lb - 0.02, -Wb + 0.03, Wb - 0.03, z_win, z_roof)
     b.add("roof", Material.METAL, -Lb, Lb, -Wb, Wb, z_roof, H, paint)
     b.add("interior", Material.CLOTHING, -Lb + 1.5, Lb - 1.5, -Wb + 0.35, Wb - 0.35, z_win - 0.2,
-          z_win + 0.5)
+          z_win + 0.5, _SEATS)
     n_p = max(2, int(L // 2.6))                       # window pillars
     for x in np.linspace(-Lb + 0.1, Lb - 0.1, n_p):
         b.add("pillar", Material.CAR_PAINT, x - 0.07, x + 0.07, -Wb + 0.01, Wb - 0.01, z_win,
