@@ -31,7 +31,15 @@ from v2x_ahd_ros.sim.materials import Material, props_array
 from v2x_ahd_ros.sim.noise import NoiseConfig, perturb_pose
 from v2x_ahd_ros.sim.roads import LAYOUTS, RoadNetwork, build_network, points_in_rects
 from v2x_ahd_ros.sim.vehicles import VehicleParts, object_templates, place_parts
-from v2x_ahd_ros.sim.world import REFL, Clutter, Parked, Traffic, build_clutter, park_vehicles
+from v2x_ahd_ros.sim.world import (
+    REFL,
+    Clutter,
+    Parked,
+    Traffic,
+    add_boundaries,
+    build_clutter,
+    park_vehicles,
+)
 
 GENERATORS = (1, 2)
 # The cast grew material ids, per-primitive owners and a ground height field (sim/lidar.py,
@@ -190,6 +198,10 @@ class Scenario:
             walk = self.ground.sidewalk + self.ground.kerb_w + 0.3
             self.clutter: Clutter = build_clutter(self.net, rng, density=cfg.clutter_density,
                                                   sidewalk=walk)
+            # Own stream (seeded from the seed): the rest of the world stays as it was drawn.
+            self.clutter = add_boundaries(self.clutter, self.net,
+                                          np.random.default_rng([cfg.seed, 0xB0DE]),
+                                          sidewalk=walk, density=cfg.clutter_density)
         else:
             self.clutter = build_clutter(self.net, rng, density=cfg.clutter_density)
         n_veh = cfg.n_vehicles
@@ -379,7 +391,8 @@ class Scenario:
         n_parts = len(parts)
         owner_row = row[parts.owner]
         kerb_m, n_k = int(Material.CONCRETE), len(self.kerbs)
-        box_kind_mat = {"building": Material.BUILDING, "wall": Material.CONCRETE}
+        box_kind_mat = {"building": Material.BUILDING, "wall": Material.CONCRETE,
+                        "hedge": Material.VEGETATION, "fence": Material.BARK}
         cl_mat = np.array([int(box_kind_mat.get(k, Material.BUILDING)) for k in cl.box_kind],
                           dtype=np.int64)
         cyl_kind_mat = {"trunk": Material.BARK, "pole": Material.POLE, "mast": Material.POLE}

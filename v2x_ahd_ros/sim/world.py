@@ -16,8 +16,8 @@ import numpy as np
 from v2x_ahd_ros.sim.roads import RoadNetwork, points_in_rects, rects_overlap
 from v2x_ahd_ros.sim.vehicles import draw_size
 
-__all__ = ["CLASSES", "Clutter", "Parked", "Traffic", "build_clutter", "park_vehicles",
-           "vehicle_boxes"]
+__all__ = ["CLASSES", "Clutter", "Parked", "Traffic", "add_boundaries", "build_clutter",
+           "park_vehicles", "vehicle_boxes"]
 
 # class -> (l range, w range, h range, share, desired speed range m/s)
 CLASSES: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[float, float], float,
@@ -147,6 +147,57 @@ def build_clutter(net: RoadNetwork, rng: np.random.Generator, *, density: float 
         sph_refl=np.clip(np.asarray(sph_refl, dtype=np.float64), 0.0, 1.0),
         cyl_kind=cyl_kind,
     )
+
+
+def add_boundaries(cl: Clutter, net: RoadNetwork, rng: np.random.Generator, *,
+                   sidewalk: float = 3.0, density: float = 1.0) -> Clutter:
+    """Generator 2: property boundaries right behind the sidewalks -- hedges, garden walls and
+    fences in runs of 3-20 m with gaps (driveways, gates, open lots) -- added to ``cl``.
+
+    Real streets are lined with such low vertical structure a few metres from the kerb; it
+    hides the road beyond it from a car's LiDAR (KITTI: about half of a sweep's returns are
+    ground, where an open street gives two thirds)."""
+    half = net.road_half_width
+    grown = net.road_rects.copy()
+    grown[:, 3] += 2 * sidewalk
+    grown[:, 2] += 2 * sidewalk
+    start = net.junction_half + sidewalk + 0.5 if net.layout != "straight" else 0.0
+    boxes, kinds, refl = [], [], []
+    for ang in net.arm_angles:
+        u = np.array([np.cos(ang), np.sin(ang)])
+        n = np.array([-u[1], u[0]])
+        for side in (-1.0, 1.0):
+            d = start + rng.uniform(0.0, 4.0)
+            while d < net.arm_length - 3.0:       # a few dozen runs per arm side
+                run = rng.uniform(3.0, 20.0)
+                r = rng.uniform()
+                if r < 0.45 * density:            # hedge: dense foliage
+                    depth, h, kind, rf = rng.uniform(0.6, 1.4), rng.uniform(0.8, 2.2), \
+                        "hedge", REFL["foliage"] * rng.uniform(0.7, 1.3)
+                elif r < 0.7 * density:           # garden wall
+                    depth, h, kind, rf = rng.uniform(0.2, 0.4), rng.uniform(0.5, 1.8), \
+                        "wall", REFL["wall"] * rng.uniform(0.6, 1.4)
+                elif r < 0.8 * density:           # fence panel (boarded)
+                    depth, h, kind, rf = 0.05, rng.uniform(1.0, 2.0), "fence", \
+                        REFL["wall"] * rng.uniform(0.5, 1.2)
+                else:
+                    d += run
+                    continue
+                lat = half + sidewalk + rng.uniform(0.05, 1.0) + depth / 2
+                c = u * (d + run / 2) + n * side * lat
+                box = np.array([c[0], c[1], h / 2, run, depth, h, ang])
+                if not rects_overlap(_box_rect(box), grown).any():
+                    boxes.append(box)
+                    kinds.append(kind)
+                    refl.append(rf)
+                d += run + rng.uniform(0.5, 6.0)
+    if not boxes:
+        return cl
+    return Clutter(boxes=np.vstack([cl.boxes, np.asarray(boxes)]),
+                   box_refl=np.concatenate([cl.box_refl, np.clip(refl, 0.0, 1.0)]),
+                   box_kind=[*cl.box_kind, *kinds], cylinders=cl.cylinders,
+                   cyl_refl=cl.cyl_refl, spheres=cl.spheres, sph_refl=cl.sph_refl,
+                   cyl_kind=cl.cyl_kind)
 
 
 def _draw_dims(rng: np.random.Generator, cls: str,
