@@ -134,11 +134,14 @@ def _route(parts: list[np.ndarray], arm_in: int, s_stop: float, turn: str,
 
 
 def build_network(layout: str, rng: np.random.Generator, *,
-                  arm_length: float = 170.0, parking: float = 0.0) -> RoadNetwork:
+                  arm_length: float = 170.0, parking: float = 0.0,
+                  straight_lanes: tuple[int, int] = (2, 3)) -> RoadNetwork:
     """Draw a road network of the given layout type (geometry drawn from ``rng``).
 
     ``parking`` (m) widens the paved surface by a parking strip along each kerb; it draws
-    nothing from ``rng``, so a seed's lanes and routes are the same with or without it."""
+    nothing from ``rng``, so a seed's lanes and routes are the same with or without it.
+    ``straight_lanes``: lanes per direction of a straight road (min, max; one draw either way).
+    """
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}; valid: {', '.join(LAYOUTS)}")
     lane_w = float(rng.uniform(3.2, 3.75))
@@ -147,7 +150,7 @@ def build_network(layout: str, rng: np.random.Generator, *,
     road_w = 2 * n * lane_w + median
     off = median / 2 + (np.arange(n) + 0.5) * lane_w   # lateral offset of lane k from the axis
     if layout == "straight":
-        n = int(rng.integers(2, 4))        # straight roads are wider: 2-3 lanes per direction
+        n = int(rng.integers(straight_lanes[0], straight_lanes[1] + 1))   # lanes per direction
         off = median / 2 + (np.arange(n) + 0.5) * lane_w
         road_w = 2 * n * lane_w + median
         L = arm_length

@@ -191,7 +191,9 @@ class Scenario:
         parking = 0.0
         if v2 and cfg.parking:   # no strip / parallel only / deep enough for echelon parking
             parking = float(rng.choice([0.0, 2.6, 5.4], p=[0.1, 0.25, 0.65]))
-        self.net: RoadNetwork = build_network(cfg.layout, rng, parking=parking)
+        # Generator 2: straight roads from residential (1 lane per direction) to arterial (3).
+        self.net: RoadNetwork = build_network(cfg.layout, rng, parking=parking,
+                                              straight_lanes=(1, 3) if v2 else (2, 3))
         self.ground: Ground | None = None
         if v2:
             self.ground = build_ground(self.net, rng, flat=not CAST_HAS_GROUND)
