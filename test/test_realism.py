@@ -145,3 +145,24 @@ def test_legacy_sample_regenerates_identically(tmp_path: Path) -> None:
         assert a.clouds.keys() == b.clouds.keys()
         for k in a.clouds:
             assert np.array_equal(np.asarray(a.clouds[k]), np.asarray(b.clouds[k]))
+
+
+def test_real_ground_follows_the_road_beside_objects() -> None:
+    """The per-object ground comes from the sweep's own road points beside each labelled box
+    (a road rising 0.3 m at 40 m), not from the box bottoms or a flat plane."""
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-60, 60, (40000, 2))
+    road = lambda p: -1.7 + 0.0075 * p[:, 0]                       # noqa: E731
+    pts = np.column_stack([xy, road(xy) + rng.normal(0, 0.01, len(xy)), rng.uniform(0, 1, len(xy))])
+    # one labelled car at 40 m whose label bottom sits 8 cm under the real road
+    box = np.array([40.0, 3.0, road(np.array([[40.0, 3.0]]))[0] - 0.08 + 0.75, 4.2, 1.8, 1.5, 0.2])
+    box2 = np.array([-20.0, -5.0, road(np.array([[-20.0, -5.0]]))[0] + 0.75, 4.0, 1.7, 1.5, 0.0])
+    sw = R.RealSweep("synthetic", pts.astype(np.float32), np.stack([box, box2]), ["Car", "Car"])
+    h = R.local_ground_heights(sw.points, sw.boxes)
+    assert h == pytest.approx(road(sw.boxes[:, :2]), abs=0.03)
+    g = R.real_ground(sw)
+    assert g.height(sw.boxes[:, :2]) == pytest.approx(road(sw.boxes[:, :2]), abs=0.03)
+    assert g.height(np.array([[0.0, 0.0]]))[0] == pytest.approx(-1.7, abs=0.03)
+    # no road points beside a box (hidden, far): its label bottom is used
+    far = np.array([[200.0, 0.0, 0.0, 4.0, 1.8, 1.5, 0.0]])
+    assert R.local_ground_heights(sw.points, far)[0] == pytest.approx(-0.75)

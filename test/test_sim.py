@@ -621,3 +621,30 @@ def test_v2_vehicles_never_overlap_parked_kerbs_or_clutter(layout: str) -> None:
         sc.traffic.step()
         moved += np.abs(sc.traffic.s - s0)
     assert (moved > 5.0).mean() > 0.4                 # traffic flows past the parked cars
+
+
+def test_v2_property_boundaries_line_the_sidewalks() -> None:
+    """Generator 2 lines the sidewalks with hedges, garden walls and fences: outside the road
+    and sidewalk, within a metre or two of the sidewalk's back edge, vegetation in the scene."""
+    from v2x_ahd_ros.sim.materials import Material
+
+    sc = Scenario(_cfg(seed=3, layout="straight", n_vehicles=10, n_frames=1, n_rsus=0,
+                       generator=2))
+    kinds = np.array(sc.clutter.box_kind)
+    lined = np.isin(kinds, ["hedge", "fence"]) | ((kinds == "wall")
+                                                   & (sc.clutter.boxes[:, 3] > 2.5))
+    assert (kinds == "hedge").sum() > 5 and (kinds == "fence").sum() > 0
+    b = sc.clutter.boxes[lined]
+    walk = sc.ground.sidewalk + sc.ground.kerb_w + 0.3
+    grown = sc.net.road_rects.copy()
+    grown[:, 3] += 2 * walk
+    grown[:, 2] += 2 * walk
+    assert not rects_overlap(b[:, [0, 1, 3, 4, 6]], grown).any()
+    lat = np.abs(b[:, 1]) - b[:, 4] / 2 - (sc.net.road_half_width + walk)   # straight: y lateral
+    assert (lat > 0).all() and (lat[np.isin(kinds[lined], ["hedge", "fence"])] < 1.1).all()
+    ws = sc.world_scene()
+    n0 = ws.n_part_boxes + len(sc.kerbs)
+    mats = ws.scene.box_mat[n0:]
+    assert (mats[kinds == "hedge"] == int(Material.VEGETATION)).all()
+    # the same seed draws the same world with or without them otherwise (own stream)
+    assert len(sc.traffic.s) == 10

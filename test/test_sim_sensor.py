@@ -229,3 +229,34 @@ def test_motion_during_sweep_skews_points() -> None:
     assert left.any() and right.any()
     assert (moving.points[left, 0] > still.points[left, 0] + 0.7).all()
     assert (moving.points[right, 0] < still.points[right, 0] - 0.7).all()
+
+
+@pytest.mark.parametrize("name", ["vlp32c", "hesai40", "pandar40"])
+def test_offset_beam_windows_cover_every_hit(name: str) -> None:
+    """The per-offset-group azimuth windows hold every (ray, box) pair that really intersects:
+    brute force over all rays of the sensor against a few boxes, near and far, all around."""
+    from v2x_ahd_ros.sim.lidar import _directions, _hit_boxes, _windows
+
+    s = PRESETS[name]
+    boxes = np.array([[6.0, 0.5, 0.0, 4.0, 1.8, 1.5, 0.4], [-3.0, 2.5, -0.5, 0.6, 0.6, 1.8, 0.0],
+                      [0.2, -30.0, 0.5, 10.0, 2.5, 3.2, 1.3],
+                      [-45.0, -44.0, 1.0, 4.5, 1.8, 1.5, 2.0],
+                      [1.0, 80.0, 3.0, 20.0, 10.0, 12.0, -0.7]])
+    o = np.array([0.0, 0.0, 1.8])
+    yaw = 0.7
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    T[:3, 3] = o
+    d_s = _directions(s)
+    dirs = d_s @ T[:3, :3].T
+    n = len(dirs)
+    ray_all = np.tile(np.arange(n), len(boxes))
+    prim_all = np.repeat(np.arange(len(boxes)), n)
+    hit = np.isfinite(_hit_boxes(o, dirs, ray_all, prim_all, boxes))
+    want = set(zip(ray_all[hit].tolist(), prim_all[hit].tolist(), strict=True))
+    assert len(want) > 500
+    r, p = _windows(s, o, yaw, boxes[:, :2], 0.5 * np.hypot(boxes[:, 3], boxes[:, 4]),
+                    boxes[:, 2] - boxes[:, 5] / 2, boxes[:, 2] + boxes[:, 5] / 2)
+    assert want <= set(zip(r.tolist(), p.tolist(), strict=True))
+    # and the windows are not the whole sweep: far fewer pairs than rays x boxes
+    assert len(r) < 0.2 * n * len(boxes)

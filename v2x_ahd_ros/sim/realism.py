@@ -305,7 +305,7 @@ def real_ground(sw: RealSweep) -> PlaneGround:
     gz = local_ground_heights(sw.points, sw.boxes) if len(sw.boxes) else np.zeros(0)
     xy = np.vstack([np.zeros((1, 2)), sw.boxes[:, :2]]) if len(sw.boxes) else np.zeros((1, 2))
     z = np.concatenate([[z0], gz])
-    if len(z) >= 4:
+    if len(z) >= 3:
         A = np.column_stack([xy, np.ones(len(z))])
         a, b, c = np.linalg.lstsq(A, z, rcond=None)[0]
     else:
