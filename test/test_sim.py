@@ -151,20 +151,21 @@ def test_ranges_fov_dtype_and_no_self_hits() -> None:
 # -- ground truth -----------------------------------------------------------------------------
 def test_gt_only_hit_vehicles_stable_ids() -> None:
     sc, frames = _frames(_cfg(n_frames=4, min_points=1))
-    prev: dict[int, np.ndarray] = {}
+    prev: dict[int, tuple[int, np.ndarray]] = {}
     n_checked = 0
-    for fr in frames:
+    for f, fr in enumerate(frames):
         assert len(fr.gt_ids) == len(set(fr.gt_ids.tolist())) > 0
         assert set(fr.gt_classes) <= {"car", "van", "truck", "bus", "pedestrian", "cyclist"}
         cloud = np.vstack([_to_map(fr.true_poses[a], fr.points[a]) for a in fr.points])
         for box, oid, n in zip(fr.gt_boxes, fr.gt_ids, fr.gt_points, strict=False):
             inside = _in_box(cloud, box, 0.15).sum()
             assert inside >= 1 and n >= 1
-            if oid in prev:   # same id = same vehicle: same size, moved < 2 m in 0.1 s
-                assert np.allclose(prev[oid][3:6], box[3:6])
-                assert np.hypot(*(prev[oid][:2] - box[:2])) < 2.0
+            if oid in prev:   # same id = same vehicle: same size, moved < 2 m per 0.1 s
+                f0, b0 = prev[oid]     # (it may have been hidden for a frame in between)
+                assert np.allclose(b0[3:6], box[3:6])
+                assert np.hypot(*(b0[:2] - box[:2])) < 2.0 * (f - f0)
                 n_checked += 1
-            prev[int(oid)] = box
+            prev[int(oid)] = (f, box)
     assert n_checked > 10
 
 
