@@ -238,7 +238,29 @@ CLASS_MAP = {"car": "car", "van": "van", "truck": "truck", "bus": "bus", "tram":
              "cyclist": "cyclist", "motor": "cyclist"}
 
 
-def _object_scene(sw: RealSweep, ground: PlaneGround, rng: np.random.Generator) -> Scene:
+def real_occluders(sw: RealSweep, ground: PlaneGround, sensor: SensorModel) -> np.ndarray:
+    """(M, 7) boxes standing for everything the real sweep hit that carries no label and is not
+    road: one small box per such return, its front face at the return, one ray spacing wide
+    (so porous foliage stays porous: the rays that went through gaps found no surface there).
+    Walls, trees, poles, unlabelled vehicles hide the labelled objects behind them as they did
+    in the real sweep."""
+    xyz = sw.points[:, :3].astype(np.float64)
+    grown = sw.boxes.copy() if len(sw.boxes) else np.zeros((0, 7))
+    grown[:, 3:6] += 0.5
+    r = np.linalg.norm(xyz, axis=1)
+    keep = ((points_in_boxes(xyz, grown) < 0) & (xyz[:, 2] > ground.height(xyz[:, :2]) + 0.25)
+            & (r > sensor.min_range))
+    q, rq = xyz[keep], r[keep]
+    el = sensor.elevations()
+    step = max(np.deg2rad(sensor.azimuth_res_deg), float(np.median(np.diff(el))))
+    side = np.clip(rq * step, 0.02, 0.5)
+    u = q / rq[:, None]
+    c = q + u * side[:, None] / 2
+    return np.column_stack([c, side, side, side, np.arctan2(q[:, 1], q[:, 0])])
+
+
+def _object_scene(sw: RealSweep, ground: PlaneGround, rng: np.random.Generator,
+                  occluders: np.ndarray | None = None) -> Scene:
     """Every labelled object of a real sweep built from the generator's parts (sim/vehicles.py)
     at its labelled box; unknown classes (KITTI ``Misc``) as plain concrete boxes."""
     from v2x_ahd_ros.sim.vehicles import vehicle_primitives
@@ -254,6 +276,8 @@ def _object_scene(sw: RealSweep, ground: PlaneGround, rng: np.random.Generator) 
     vb[:, 2] -= LABEL_MARGIN / 2
     parts = vehicle_primitives(vb, [c for c in cls if c is not None], rng)
     other = sw.boxes[~known] if len(sw.boxes) else np.zeros((0, 7))
+    if occluders is not None and len(occluders):
+        other = np.vstack([other, occluders])
     boxes = np.vstack([parts.boxes, other])
     mats = np.concatenate([parts.mat, np.full(len(other), int(Material.CONCRETE))])
     scale = np.concatenate([parts.refl_scale, np.ones(len(other))])
@@ -326,10 +350,11 @@ def object_measures(sweeps: Sequence[RealSweep], sensor: SensorModel, dataset: s
         if not sel:
             continue
         ground = real_ground(sw)
+        occ = real_occluders(sw, ground, sensor)
         real_in = points_in_boxes(sw.points[:, :3].astype(np.float64), sw.boxes[sel])
         counts = np.zeros(len(sel))
         for _ in range(n_draws):
-            scene = _object_scene(sw, ground, rng)
+            scene = _object_scene(sw, ground, rng, occ)
             s = cast(sensor, np.eye(4), scene, rng)
             sim_in = points_in_boxes(s.points[:, :3].astype(np.float64), sw.boxes[sel])
             counts += np.bincount(sim_in[sim_in >= 0], minlength=len(sel))[:len(sel)]
