@@ -299,12 +299,20 @@ def fit_ground_plane(boxes: np.ndarray, fallback_z: float) -> PlaneGround:
 
 
 def local_ground_heights(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """(K,) the real road height beside each labelled box, from the sweep itself: the mode (5 cm
-    bins) of z of the points 0.3-3 m outside the box footprint within 0.4 m of the box bottom;
-    the box bottom where fewer than 8 such points exist (far or hidden objects)."""
+    """(K,) the real road height beside each labelled box, from the sweep itself: the 20th
+    percentile of z of the points 0.3-3 m outside the box footprint, outside every labelled box
+    (neighbours' bodies are no road), within 0.4 m of the box bottom; the box bottom where fewer
+    than 8 such points exist (far or hidden objects). A low percentile, as kerbs, low walls and
+    unlabelled objects beside a car only ever add points above the road."""
     out = boxes[:, 2] - boxes[:, 5] / 2 if len(boxes) else np.zeros(0)
     out = out.astype(np.float64).copy()
+    if len(boxes) == 0:
+        return out
     xyz = points[:, :3].astype(np.float64)
+    grown = boxes.copy()
+    grown[:, 3:5] += 0.6
+    grown[:, 5] += 0.6
+    xyz = xyz[points_in_boxes(xyz, grown) < 0]
     for k, b in enumerate(boxes):            # tens of boxes per sweep
         near = np.abs(xyz[:, :2] - b[:2]).max(axis=1) < 0.5 * max(b[3], b[4]) + 3.0
         p = xyz[near]
@@ -315,8 +323,7 @@ def local_ground_heights(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
         ring = np.maximum(u, v)
         z = p[(ring > 0.3) & (ring < 3.0) & (np.abs(p[:, 2] - out[k]) < 0.4), 2]
         if len(z) >= 8:
-            h, e = np.histogram(z, bins=np.arange(z.min(), z.max() + 0.05, 0.05))
-            out[k] = e[np.argmax(h)] + 0.025
+            out[k] = np.percentile(z, 20)
     return out
 
 
