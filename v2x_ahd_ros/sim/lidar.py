@@ -3,8 +3,9 @@
 Rays are a (beam x azimuth) grid (beams from the sensor's elevation table, each with its azimuth
 offset). For every primitive (oriented box, vertical cylinder, sphere) the rays that can possibly
 hit it are found from its angular footprint seen from the sensor (a window of azimuth columns x
-elevation rows), and all (ray, primitive) candidate pairs of a sweep are intersected in one batch
-per primitive type. The nearest hit per ray wins (ground included), so occlusion is exact: a ray
+elevation rows; beams that fire at an azimuth offset get the window shifted by their offset),
+and all (ray, primitive) candidate pairs of a sweep are intersected in one batch per primitive
+type. The nearest hit per ray wins (ground included), so occlusion is exact: a ray
 stops at its first surface, except where a material lets it pass (glass, foliage: ``pass_prob``
 per ray and surface; the ray then goes on to the next surface).
 
