@@ -5,10 +5,12 @@ SUSTech: ``hesai40``):
 
 1. *Per object.* Every labelled vehicle of a real sweep (KITTI: ``Car``; SUSTech: ``Car``,
    ``Truck``, ``Bus``) is cast at its real position, heading and size, together with the sweep's
-   other labelled objects (they occlude) over the real ground (KITTI: flat, 1.73 m below the
-   sensor; SUSTech: the plane through the labelled boxes' bottoms, as that sensor is tilted). The
-   points inside the label box are counted the same way in the real and the simulated sweep
-   (mean of a few sensor-noise draws); each must be within +-35 % of the real count.
+   other labelled objects (they occlude), over the real road and behind the real sweep's
+   unlabelled returns, both measured from the sweep itself (:func:`real_ground`: road heights
+   beside every labelled box and under the sensor; :func:`real_occluders`: one ray-spacing box
+   per return that lies in no label box and above the road). The points inside the label box
+   are counted the same way in the real and the simulated sweep (mean of six sensor-noise and
+   part draws); each must be within +-35 % of the real count.
 2. *Per sweep.* Street scenes from the project's generator (roads, buildings, trees, poles,
    traffic; materials from sim/materials.py) are cast with the same preset and compared with
    the real sweeps, pooled: points per sweep (+-20 %), ground share, intensity mean and std
@@ -32,8 +34,9 @@ import numpy as np
 from v2x_ahd_ros.sim.lidar import PRESETS, Scene, SensorModel, cast
 from v2x_ahd_ros.sim.materials import Material
 
-__all__ = ["Measure", "RealSweep", "SweepStats", "load_real", "object_measures", "report",
-           "street_sweeps", "sweep_measures", "sweep_stats"]
+__all__ = ["Measure", "RealSweep", "SweepStats", "load_real", "local_ground_heights",
+           "object_measures", "real_ground", "real_occluders", "report", "street_sweeps",
+           "sweep_measures", "sweep_stats"]
 
 RANGE_BINS = np.array([0.0, 5.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 80.0, 120.0, 250.0])
 LABEL_MARGIN = 0.05   # m between a labelled object's surface and its box (per side)
