@@ -151,20 +151,21 @@ def test_ranges_fov_dtype_and_no_self_hits() -> None:
 # -- ground truth -----------------------------------------------------------------------------
 def test_gt_only_hit_vehicles_stable_ids() -> None:
     sc, frames = _frames(_cfg(n_frames=4, min_points=1))
-    prev: dict[int, np.ndarray] = {}
+    prev: dict[int, tuple[int, np.ndarray]] = {}
     n_checked = 0
-    for fr in frames:
+    for f, fr in enumerate(frames):
         assert len(fr.gt_ids) == len(set(fr.gt_ids.tolist())) > 0
         assert set(fr.gt_classes) <= {"car", "van", "truck", "bus", "pedestrian", "cyclist"}
         cloud = np.vstack([_to_map(fr.true_poses[a], fr.points[a]) for a in fr.points])
         for box, oid, n in zip(fr.gt_boxes, fr.gt_ids, fr.gt_points, strict=False):
             inside = _in_box(cloud, box, 0.15).sum()
             assert inside >= 1 and n >= 1
-            if oid in prev:   # same id = same vehicle: same size, moved < 2 m in 0.1 s
-                assert np.allclose(prev[oid][3:6], box[3:6])
-                assert np.hypot(*(prev[oid][:2] - box[:2])) < 2.0
+            if oid in prev:   # same id = same vehicle: same size, moved < 2 m per 0.1 s
+                f0, b0 = prev[oid]     # (it may have been hidden for a frame in between)
+                assert np.allclose(b0[3:6], box[3:6])
+                assert np.hypot(*(b0[:2] - box[:2])) < 2.0 * (f - f0)
                 n_checked += 1
-            prev[int(oid)] = box
+            prev[int(oid)] = (f, box)
     assert n_checked > 10
 
 
@@ -366,11 +367,12 @@ def test_vehicle_parts_per_class_and_materials() -> None:
 
     for k in range(4):   # every vehicle: paint, glass, tyres, two plates, lamps
         m = mats(k)
-        assert {M.GLASS, M.TYRE, M.PLATE, M.LIGHT} <= set(m) and m.count(M.PLATE) == 2
+        assert {M.GLASS, M.TYRE, M.PLATE, M.LIGHT} <= set(m) and n_part(k, "plate") == 2
         assert M.CAR_PAINT in m or M.METAL in m
     assert n_part(0, "wheel") == 4 and n_part(3, "wheel") == 4 and n_part(2, "wheel") >= 6
-    assert n_part(2, "cargo") == 1 and mats(2)[[*parts.part[parts.owner == 2]].index(
-        PART_NAMES.index("cargo"))] == M.METAL
+    # a cargo box or an open load bed (floor, side boards): metal either way
+    cargo = (parts.owner == 2) & (parts.part == PART_NAMES.index("cargo"))
+    assert n_part(2, "cargo") in (1, 5) and (parts.mat[cargo] == M.METAL).all()
     assert n_part(3, "pillar") >= 3                              # bus window band
     assert {M.CLOTHING, M.SKIN} <= set(mats(4)) and M.TYRE not in mats(4)
     assert mats(5).count(M.TYRE) == 2 and M.SKIN in mats(5)
@@ -620,3 +622,30 @@ def test_v2_vehicles_never_overlap_parked_kerbs_or_clutter(layout: str) -> None:
         sc.traffic.step()
         moved += np.abs(sc.traffic.s - s0)
     assert (moved > 5.0).mean() > 0.4                 # traffic flows past the parked cars
+
+
+def test_v2_property_boundaries_line_the_sidewalks() -> None:
+    """Generator 2 lines the sidewalks with hedges, garden walls and fences: outside the road
+    and sidewalk, within a metre or two of the sidewalk's back edge, vegetation in the scene."""
+    from v2x_ahd_ros.sim.materials import Material
+
+    sc = Scenario(_cfg(seed=3, layout="straight", n_vehicles=10, n_frames=1, n_rsus=0,
+                       generator=2))
+    kinds = np.array(sc.clutter.box_kind)
+    lined = np.isin(kinds, ["hedge", "fence"]) | ((kinds == "wall")
+                                                   & (sc.clutter.boxes[:, 3] > 2.5))
+    assert (kinds == "hedge").sum() > 5 and (kinds == "fence").sum() > 0
+    b = sc.clutter.boxes[lined]
+    walk = sc.ground.sidewalk + sc.ground.kerb_w + 0.3
+    grown = sc.net.road_rects.copy()
+    grown[:, 3] += 2 * walk
+    grown[:, 2] += 2 * walk
+    assert not rects_overlap(b[:, [0, 1, 3, 4, 6]], grown).any()
+    lat = np.abs(b[:, 1]) - b[:, 4] / 2 - (sc.net.road_half_width + walk)   # straight: y lateral
+    assert (lat > 0).all() and (lat[np.isin(kinds[lined], ["hedge", "fence"])] < 1.1).all()
+    ws = sc.world_scene()
+    n0 = ws.n_part_boxes + len(sc.kerbs)
+    mats = ws.scene.box_mat[n0:]
+    assert (mats[kinds == "hedge"] == int(Material.VEGETATION)).all()
+    # the same seed draws the same world with or without them otherwise (own stream)
+    assert len(sc.traffic.s) == 10

@@ -5,10 +5,12 @@ SUSTech: ``hesai40``):
 
 1. *Per object.* Every labelled vehicle of a real sweep (KITTI: ``Car``; SUSTech: ``Car``,
    ``Truck``, ``Bus``) is cast at its real position, heading and size, together with the sweep's
-   other labelled objects (they occlude) over the real ground (KITTI: flat, 1.73 m below the
-   sensor; SUSTech: the plane through the labelled boxes' bottoms, as that sensor is tilted). The
-   points inside the label box are counted the same way in the real and the simulated sweep
-   (mean of a few sensor-noise draws); each must be within +-35 % of the real count.
+   other labelled objects (they occlude), over the real road and behind the real sweep's
+   unlabelled returns, both measured from the sweep itself (:func:`real_ground`: road heights
+   beside every labelled box and under the sensor; :func:`real_occluders`: one ray-spacing box
+   per return that lies in no label box and above the road). The points inside the label box
+   are counted the same way in the real and the simulated sweep (mean of six sensor-noise and
+   part draws); each must be within +-35 % of the real count.
 2. *Per sweep.* Street scenes from the project's generator (roads, buildings, trees, poles,
    traffic; materials from sim/materials.py) are cast with the same preset and compared with
    the real sweeps, pooled: points per sweep (+-20 %), ground share, intensity mean and std
@@ -32,8 +34,9 @@ import numpy as np
 from v2x_ahd_ros.sim.lidar import PRESETS, Scene, SensorModel, cast
 from v2x_ahd_ros.sim.materials import Material
 
-__all__ = ["Measure", "RealSweep", "SweepStats", "load_real", "object_measures", "report",
-           "street_sweeps", "sweep_measures", "sweep_stats"]
+__all__ = ["Measure", "RealSweep", "SweepStats", "load_real", "local_ground_heights",
+           "object_measures", "real_ground", "real_occluders", "report", "street_sweeps",
+           "sweep_measures", "sweep_stats"]
 
 RANGE_BINS = np.array([0.0, 5.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 80.0, 120.0, 250.0])
 LABEL_MARGIN = 0.05   # m between a labelled object's surface and its box (per side)
@@ -238,7 +241,29 @@ CLASS_MAP = {"car": "car", "van": "van", "truck": "truck", "bus": "bus", "tram":
              "cyclist": "cyclist", "motor": "cyclist"}
 
 
-def _object_scene(sw: RealSweep, ground: PlaneGround, rng: np.random.Generator) -> Scene:
+def real_occluders(sw: RealSweep, ground: PlaneGround, sensor: SensorModel) -> np.ndarray:
+    """(M, 7) boxes standing for everything the real sweep hit that carries no label and is not
+    road: one small box per such return, its front face at the return, one ray spacing wide
+    (so porous foliage stays porous: the rays that went through gaps found no surface there).
+    Walls, trees, poles, unlabelled vehicles hide the labelled objects behind them as they did
+    in the real sweep."""
+    xyz = sw.points[:, :3].astype(np.float64)
+    grown = sw.boxes.copy() if len(sw.boxes) else np.zeros((0, 7))
+    grown[:, 3:6] += 0.5
+    r = np.linalg.norm(xyz, axis=1)
+    keep = ((points_in_boxes(xyz, grown) < 0) & (xyz[:, 2] > ground.height(xyz[:, :2]) + 0.25)
+            & (r > sensor.min_range))
+    q, rq = xyz[keep], r[keep]
+    el = sensor.elevations()
+    step = max(np.deg2rad(sensor.azimuth_res_deg), float(np.median(np.diff(el))))
+    side = np.clip(rq * step, 0.02, 0.5)
+    u = q / rq[:, None]
+    c = q + u * side[:, None] / 2
+    return np.column_stack([c, side, side, side, np.arctan2(q[:, 1], q[:, 0])])
+
+
+def _object_scene(sw: RealSweep, ground: PlaneGround, rng: np.random.Generator,
+                  occluders: np.ndarray | None = None) -> Scene:
     """Every labelled object of a real sweep built from the generator's parts (sim/vehicles.py)
     at its labelled box; unknown classes (KITTI ``Misc``) as plain concrete boxes."""
     from v2x_ahd_ros.sim.vehicles import vehicle_primitives
@@ -254,6 +279,8 @@ def _object_scene(sw: RealSweep, ground: PlaneGround, rng: np.random.Generator) 
     vb[:, 2] -= LABEL_MARGIN / 2
     parts = vehicle_primitives(vb, [c for c in cls if c is not None], rng)
     other = sw.boxes[~known] if len(sw.boxes) else np.zeros((0, 7))
+    if occluders is not None and len(occluders):
+        other = np.vstack([other, occluders])
     boxes = np.vstack([parts.boxes, other])
     mats = np.concatenate([parts.mat, np.full(len(other), int(Material.CONCRETE))])
     scale = np.concatenate([parts.refl_scale, np.ones(len(other))])
@@ -274,8 +301,55 @@ def fit_ground_plane(boxes: np.ndarray, fallback_z: float) -> PlaneGround:
     return PlaneGround(float(a), float(b), float(c), boxes[:, :2].copy(), res)
 
 
+def local_ground_heights(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(K,) the real road height beside each labelled box, from the sweep itself: the 20th
+    percentile of z of the points 0.3-3 m outside the box footprint, outside every labelled box
+    (neighbours' bodies are no road), within 0.4 m of the box bottom; the box bottom where fewer
+    than 8 such points exist (far or hidden objects). A low percentile, as kerbs, low walls and
+    unlabelled objects beside a car only ever add points above the road."""
+    out = boxes[:, 2] - boxes[:, 5] / 2 if len(boxes) else np.zeros(0)
+    out = out.astype(np.float64).copy()
+    if len(boxes) == 0:
+        return out
+    xyz = points[:, :3].astype(np.float64)
+    grown = boxes.copy()
+    grown[:, 3:5] += 0.6
+    grown[:, 5] += 0.6
+    xyz = xyz[points_in_boxes(xyz, grown) < 0]
+    for k, b in enumerate(boxes):            # tens of boxes per sweep
+        near = np.abs(xyz[:, :2] - b[:2]).max(axis=1) < 0.5 * max(b[3], b[4]) + 3.0
+        p = xyz[near]
+        d = p - b[:3]
+        c, s = np.cos(b[6]), np.sin(b[6])
+        u = np.abs(c * d[:, 0] + s * d[:, 1]) - b[3] / 2
+        v = np.abs(-s * d[:, 0] + c * d[:, 1]) - b[4] / 2
+        ring = np.maximum(u, v)
+        z = p[(ring > 0.3) & (ring < 3.0) & (np.abs(p[:, 2] - out[k]) < 0.4), 2]
+        if len(z) >= 8:
+            out[k] = np.percentile(z, 20)
+    return out
+
+
+def real_ground(sw: RealSweep) -> PlaneGround:
+    """The real road of a sweep for the per-object casts: a plane through the road heights
+    measured beside every labelled object and under the sensor (the 4-12 m mode), with smooth
+    local corrections to each; a sloped or cambered real road neither buries a car's wheels nor
+    hides the road points a beam puts inside a far car's box."""
+    z0 = ground_height(sw.points)
+    gz = local_ground_heights(sw.points, sw.boxes) if len(sw.boxes) else np.zeros(0)
+    xy = np.vstack([np.zeros((1, 2)), sw.boxes[:, :2]]) if len(sw.boxes) else np.zeros((1, 2))
+    z = np.concatenate([[z0], gz])
+    if len(z) >= 3:
+        A = np.column_stack([xy, np.ones(len(z))])
+        a, b, c = np.linalg.lstsq(A, z, rcond=None)[0]
+    else:
+        a, b, c = 0.0, 0.0, float(z0)
+    res = z - (a * xy[:, 0] + b * xy[:, 1] + c)
+    return PlaneGround(float(a), float(b), float(c), xy.copy(), res)
+
+
 def object_measures(sweeps: Sequence[RealSweep], sensor: SensorModel, dataset: str,
-                    *, flat_height: float | None, n_draws: int = 3, seed: int = 0
+                    *, n_draws: int = 6, seed: int = 0
                     ) -> list[Measure]:
     """Per labelled vehicle: real vs. simulated points inside its box (+-35 %)."""
     vehicle_cls = VEHICLE_CLASSES[dataset]
@@ -285,14 +359,12 @@ def object_measures(sweeps: Sequence[RealSweep], sensor: SensorModel, dataset: s
         sel = [i for i, c in enumerate(sw.classes) if c in vehicle_cls]
         if not sel:
             continue
-        if flat_height is not None:
-            ground = PlaneGround(0.0, 0.0, -flat_height)
-        else:
-            ground = fit_ground_plane(sw.boxes, ground_height(sw.points))
+        ground = real_ground(sw)
+        occ = real_occluders(sw, ground, sensor)
         real_in = points_in_boxes(sw.points[:, :3].astype(np.float64), sw.boxes[sel])
         counts = np.zeros(len(sel))
         for _ in range(n_draws):
-            scene = _object_scene(sw, ground, rng)
+            scene = _object_scene(sw, ground, rng, occ)
             s = cast(sensor, np.eye(4), scene, rng)
             sim_in = points_in_boxes(s.points[:, :3].astype(np.float64), sw.boxes[sel])
             counts += np.bincount(sim_in[sim_in >= 0], minlength=len(sel))[:len(sel)]
@@ -367,8 +439,7 @@ def report(root: str | Path, *, sensor: str | None = None, n_sim: int = 8,
     sen = PRESETS[name]
     lines = [f"realism: {len(sweeps)} real {dataset} sweeps from {root}, preset {name} at "
              f"{sen.mount_height:.2f} m, {n_sim} simulated street sweeps"]
-    ms = object_measures(sweeps, sen, dataset,
-                         flat_height=sen.mount_height if dataset == "kitti" else None, seed=seed)
+    ms = object_measures(sweeps, sen, dataset, seed=seed)
     real, sim = SweepStats(), SweepStats()
     vc = VEHICLE_CLASSES[dataset]
     per_real = []
