@@ -289,18 +289,6 @@ def _object_scene(sw: RealSweep, ground: PlaneGround, rng: np.random.Generator,
                  box_refl_scale=scale, box_owner=owner.astype(np.int64), ground=ground)
 
 
-def fit_ground_plane(boxes: np.ndarray, fallback_z: float) -> PlaneGround:
-    """Plane through the labelled boxes' bottom centres (least squares), with local corrections
-    to each bottom; flat at ``fallback_z`` with fewer than 3 boxes."""
-    if len(boxes) < 3:
-        return PlaneGround(0.0, 0.0, fallback_z)
-    bottom = boxes[:, 2] - boxes[:, 5] / 2
-    A = np.column_stack([boxes[:, 0], boxes[:, 1], np.ones(len(boxes))])
-    a, b, c = np.linalg.lstsq(A, bottom, rcond=None)[0]
-    res = bottom - A @ np.array([a, b, c])
-    return PlaneGround(float(a), float(b), float(c), boxes[:, :2].copy(), res)
-
-
 def local_ground_heights(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """(K,) the real road height beside each labelled box, from the sweep itself: the 20th
     percentile of z of the points 0.3-3 m outside the box footprint, outside every labelled box
