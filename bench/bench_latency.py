@@ -58,8 +58,6 @@ ECHO = textwrap.dedent("""
 
 def ros_stages(fields: dict, cloud: np.ndarray, repeats: int, domain: int) -> dict:
     """rclpy (de)serialization of one feature and the DDS one-way time of feature and cloud."""
-    import array
-
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -69,9 +67,9 @@ def ros_stages(fields: dict, cloud: np.ndarray, repeats: int, domain: int) -> di
     from sensor_msgs.msg import PointCloud2, PointField
     from v2x_ahd_msgs.msg import CooperativeFeature
 
+    from v2x_ahd_ros.convert.pointcloud import CloudClasses, cloud_msg
     from v2x_ahd_ros.features import fields_from_msg, fill_feature_msg
     from v2x_ahd_ros.nodes.testing import ros_test_env
-    from v2x_ahd_ros.pointcloud import fill_cloud_msg, xyzi_to_cloud_fields
 
     out: dict = {}
     ser, deser = [], []
@@ -86,8 +84,8 @@ def ros_stages(fields: dict, cloud: np.ndarray, repeats: int, domain: int) -> di
     out["ros_serialize"] = float(np.median(ser[1:]))
     out["ros_deserialize"] = float(np.median(deser[1:]))
     out["feature_msg_bytes"] = len(raw)
-    cmsg = fill_cloud_msg(PointCloud2(), xyzi_to_cloud_fields(cloud), PointField)
-    cmsg.data = array.array("B", bytes(cmsg.data))
+    cmsg = cloud_msg(CloudClasses.from_message_classes(PointCloud2, PointField), cloud, 0,
+                     "lidar")
     craw = serialize_message(cmsg)
     out["cloud_msg_bytes"] = len(craw)
 

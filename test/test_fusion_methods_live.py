@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from test_nodes import AGENTS, Rig, _canonical, _domain, _frames, offline
 
-from v2x_ahd_ros.bag.detections import detections_to_boxes
 from v2x_ahd_ros.config import FusionConfig
+from v2x_ahd_ros.convert.detections import detections_to_boxes
 from v2x_ahd_ros.geometry import wrap_angle
 from v2x_ahd_ros.runtime.testing import make_random_checkpoint, tiny_config
 

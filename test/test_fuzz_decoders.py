@@ -7,7 +7,7 @@ reproducible and fast. Decoders and their documented errors:
 * PointCloud2 (``pointcloud.cloud_to_xyzi``): PointCloudError;
 * CooperativeFeature (``features.fields_from_msg`` + ``decode_feature``): FeatureError; the
   verifier (``security.Verifier.verify``): AuthError;
-* Detection3DArray (``bag.detections.detections_to_boxes``): none for a well-typed message; CDR
+* Detection3DArray (``convert.detections.detections_to_boxes``): none for a well-typed message; CDR
   bytes (rosbags ``deserialize_cdr``) may raise, the callers count that as ``malformed``;
 * bags (``bag.reader.BagReader`` on mutated mcap bytes, strict=False): nothing, problems counted;
   strict=True: BagError only;
@@ -30,11 +30,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from v2x_ahd_ros.bag.detections import detections_to_boxes
 from v2x_ahd_ros.bag.layout import DETECTIONS_TYPE, AgentInfo
 from v2x_ahd_ros.bag.reader import BagError, BagReader
 from v2x_ahd_ros.bag.writer import ScenarioWriter
 from v2x_ahd_ros.config import GridSpec
+from v2x_ahd_ros.convert.detections import detections_to_boxes
+from v2x_ahd_ros.convert.pointcloud import PointCloudError, cloud_to_xyzi, xyzi_to_cloud_fields
 from v2x_ahd_ros.features import (
     ENCODING_SPARSE_COO,
     GRID_KEYS,
@@ -48,7 +49,6 @@ from v2x_ahd_ros.features import (
 from v2x_ahd_ros.geometry import se3
 from v2x_ahd_ros.importer.opv2v import PcdError, load_yaml, read_pcd
 from v2x_ahd_ros.msgs import get_typestore
-from v2x_ahd_ros.pointcloud import PointCloudError, cloud_to_xyzi, xyzi_to_cloud_fields
 from v2x_ahd_ros.security import AuthError, Signer, TrustStore, Verifier
 from v2x_ahd_ros.security.keys import generate_key, trust_path
 

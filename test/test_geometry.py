@@ -137,7 +137,7 @@ def test_corners_round_trip_and_box_transform_matches_corners() -> None:
 
 
 def test_numpy_only_modules_import_without_torch_or_rclpy() -> None:
-    code = ("import sys; import v2x_ahd_ros.geometry, v2x_ahd_ros.pointcloud, "
+    code = ("import sys; import v2x_ahd_ros.geometry, v2x_ahd_ros.convert.pointcloud, "
             "v2x_ahd_ros.bag.reader, v2x_ahd_ros.bag.writer, v2x_ahd_ros.data.view; "
             "bad = [m for m in ('torch', 'rclpy') if m in sys.modules]; "
             "assert not bad, bad")

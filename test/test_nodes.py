@@ -17,7 +17,7 @@ from tf2_msgs.msg import TFMessage
 from vision_msgs.msg import Detection3DArray
 from visualization_msgs.msg import MarkerArray
 
-from v2x_ahd_ros.bag.detections import detections_to_boxes
+from v2x_ahd_ros.convert.detections import detections_to_boxes
 from v2x_ahd_ros.data.view import build_sample
 from v2x_ahd_ros.geometry import set_transform
 from v2x_ahd_ros.model.checkpoint import load_checkpoint

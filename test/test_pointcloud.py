@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from v2x_ahd_ros import pointcloud as pc
-from v2x_ahd_ros.pointcloud import PointCloudError, PointFieldSpec
+from v2x_ahd_ros.convert import pointcloud as pc
+from v2x_ahd_ros.convert.pointcloud import PointCloudError, PointFieldSpec
 
 NP = {1: np.int8, 2: np.uint8, 3: np.int16, 4: np.uint16, 5: np.int32, 6: np.uint32,
       7: np.float32, 8: np.float64}
@@ -85,8 +85,11 @@ def test_rclpy_message_round_trip() -> None:
     from sensor_msgs.msg import PointCloud2, PointField
 
     pts = _xyzi(100, np.random.default_rng(6))
-    msg = pc.fill_cloud_msg(PointCloud2(), pc.xyzi_to_cloud_fields(pts), PointField)
+    msg = pc.cloud_msg(pc.CloudClasses.from_message_classes(PointCloud2, PointField), pts,
+                       1_700_000_000_123_456_789, "lidar")
     assert msg.point_step == 16 and msg.width == 100 and len(msg.fields) == 4
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1_700_000_000, 123_456_789)
+    assert msg.header.frame_id == "lidar"
     out, stats = pc.cloud_to_xyzi(msg)
     np.testing.assert_array_equal(out, pts)
     assert stats.nonfinite_dropped == 0 and not stats.intensity_missing

@@ -239,9 +239,9 @@ def test_trust_file_errors_name_the_problem(tmp_path):
 
 
 def test_attestation_digests():
-    from v2x_ahd_ros.bag.detections import boxes_to_rosbags_msg
+    from v2x_ahd_ros.convert.detections import boxes_to_rosbags_msg
+    from v2x_ahd_ros.convert.pointcloud import xyzi_to_cloud_fields
     from v2x_ahd_ros.msgs import get_typestore
-    from v2x_ahd_ros.pointcloud import xyzi_to_cloud_fields
 
     boxes = np.array([[5.0, 1.0, 0.0, 4.0, 2.0, 1.5, 0.3], [9.0, -1.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
     msg = boxes_to_rosbags_msg(get_typestore(), 5 * NS_PER_S, "cav_1/lidar", boxes, [0.9, 0.8])
@@ -249,7 +249,7 @@ def test_attestation_digests():
     assert detections_digest(msg) == d1 and len(d1) == 32
     msg.detections[1].bbox.center.position.x = 9.5
     assert detections_digest(msg) != d1
-    from v2x_ahd_ros.bag.detections import detections_to_boxes
+    from v2x_ahd_ros.convert.detections import detections_to_boxes
     from v2x_ahd_ros.security.canonical import boxes_digest, points_digest
 
     ds = detections_to_boxes(msg)

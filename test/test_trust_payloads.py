@@ -22,7 +22,7 @@ from std_msgs.msg import UInt32
 from v2x_ahd_msgs.msg import CooperativeFeature
 from vision_msgs.msg import Detection3D, Detection3DArray, ObjectHypothesisWithPose
 
-from v2x_ahd_ros.bag.detections import fill_detection_array
+from v2x_ahd_ros.convert.detections import fill_detection_array
 from v2x_ahd_ros.nodes import reliable_qos, sensor_qos
 from v2x_ahd_ros.nodes.testing import (
     NodeProcess,

@@ -1,8 +1,4 @@
-"""Shim: this module moved to :mod:`v2x_ahd_ros.convert.detections` (the one ROS boundary).
-
-The old import path is an alias of the new module (same object, private names included), kept
-while code written against it is migrated; import from ``v2x_ahd_ros.convert.detections``.
-"""
+"""Alias of convert.detections, kept only for nodes/encoder_node.py and nodes/fusion_node.py."""
 
 import sys
 

@@ -30,7 +30,6 @@ __all__ = [
     "cloud_msg",
     "cloud_to_structured",
     "cloud_to_xyzi",
-    "fill_cloud_msg",
     "structured_to_cloud_fields",
     "xyzi_to_cloud_fields",
 ]
@@ -311,20 +310,6 @@ def xyzi_to_cloud_fields(points: np.ndarray) -> CloudFields:
     return CloudFields(fields=fields, point_step=16, row_step=16 * pts.shape[0], data=pts.tobytes(),
                        height=1, width=pts.shape[0], is_bigendian=False,
                        is_dense=bool(np.isfinite(pts[:, :3]).all()))
-
-
-def fill_cloud_msg(msg: Any, cf: CloudFields, field_factory: Any) -> Any:
-    """Fill a PointCloud2 message (rclpy) in place from ``cf``; ``field_factory`` is PointField.
-
-    ``field_factory(name=..., offset=..., datatype=..., count=...)`` builds one field.
-    """
-    msg.height, msg.width = cf.height, cf.width
-    msg.fields = [field_factory(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
-                  for f in cf.fields]
-    msg.is_bigendian, msg.point_step, msg.row_step = cf.is_bigendian, cf.point_step, cf.row_step
-    msg.data = cf.data
-    msg.is_dense = cf.is_dense
-    return msg
 
 
 @dataclass(frozen=True)

@@ -69,9 +69,9 @@ def detection_bag_frames(path: str | Path, egos: Sequence[str] | None,
                          strict: bool = False, *,
                          protocol: str = "opencood") -> Iterator[FrameResult]:
     """FrameResults of a recorded detection bag, one per detection message."""
-    from ..bag.detections import detections_to_boxes
     from ..bag.layout import GT_TOPIC, detections_topic, sensor_frame, stamp_to_ns
     from ..bag.reader import BagReader
+    from ..convert.detections import detections_to_boxes
     from ..geometry import inv_se3, pose_to_matrix, transform_boxes
     from ..model.ego_footprint import ego_box_index
 

@@ -293,8 +293,10 @@ def guarded(method: Callable[..., None]) -> Callable[..., None]:
 
 
 def stamp_ns(stamp: Any) -> int:
-    """``builtin_interfaces/Time`` -> int nanoseconds."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    """``builtin_interfaces/Time`` -> int nanoseconds (:func:`convert.stamps.stamp_to_ns`)."""
+    from v2x_ahd_ros.convert.stamps import stamp_to_ns
+
+    return stamp_to_ns(stamp)
 
 
 def now_ns(node: Node) -> int:

@@ -142,34 +142,28 @@ def diag_values(msgs: list[Any], hardware_id: str) -> dict[str, str]:
 
 
 def cloud_msg(points: np.ndarray, stamp_ns: int, frame_id: str) -> Any:
-    """(N, 4) x, y, z, intensity -> sensor_msgs/PointCloud2 (float32 fields)."""
-    import array
+    """(N, 4) x, y, z, intensity -> rclpy sensor_msgs/PointCloud2 (float32 fields).
 
+    A thin wrapper over the one builder, :func:`v2x_ahd_ros.convert.pointcloud.cloud_msg`.
+    """
     from sensor_msgs.msg import PointCloud2, PointField
 
-    from v2x_ahd_ros.pointcloud import xyzi_to_cloud_fields
+    from v2x_ahd_ros.convert.pointcloud import CloudClasses
+    from v2x_ahd_ros.convert.pointcloud import cloud_msg as build
 
-    cf = xyzi_to_cloud_fields(points)
-    msg = PointCloud2()
-    msg.height, msg.width = cf.height, cf.width
-    msg.fields = [PointField(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
-                  for f in cf.fields]
-    msg.is_bigendian, msg.point_step, msg.row_step = False, cf.point_step, cf.row_step
-    msg.data = array.array("B", cf.data)         # array: skips rclpy's per-byte check
-    msg.is_dense = cf.is_dense
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    msg.header.frame_id = frame_id
-    return msg
+    return build(CloudClasses.from_message_classes(PointCloud2, PointField), points, stamp_ns,
+                 frame_id)
 
 
 def pose_msg(T: np.ndarray, stamp_ns: int, frame_id: str = "map") -> Any:
     """4x4 -> geometry_msgs/PoseStamped."""
     from geometry_msgs.msg import PoseStamped
 
+    from v2x_ahd_ros.convert.stamps import set_stamp
     from v2x_ahd_ros.geometry import set_pose
 
     msg = PoseStamped()
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    set_stamp(msg.header.stamp, stamp_ns)
     msg.header.frame_id = frame_id
     set_pose(msg.pose, T)
     return msg

@@ -130,9 +130,9 @@ def points_digest(points: np.ndarray) -> bytes:
 
 def detections_digest(msg: Any) -> bytes:
     """Digest of a Detection3DArray: :func:`boxes_digest` of what the fusion decodes from it
-    (``bag.detections.detections_to_boxes``), so sender and receiver hash the same numbers
+    (``convert.detections.detections_to_boxes``), so sender and receiver hash the same numbers
     whatever the CDR padding or message library."""
-    from v2x_ahd_ros.bag.detections import detections_to_boxes
+    from v2x_ahd_ros.convert.detections import detections_to_boxes
 
     ds = detections_to_boxes(msg)
     return boxes_digest(ds.boxes, ds.scores)
@@ -141,6 +141,6 @@ def detections_digest(msg: Any) -> bytes:
 def cloud_digest(msg: Any) -> bytes:
     """Digest of a PointCloud2: :func:`points_digest` of what the fusion decodes from it
     (``pointcloud.cloud_to_xyzi``); raises PointCloudError on a malformed cloud."""
-    from v2x_ahd_ros.pointcloud import cloud_to_xyzi
+    from v2x_ahd_ros.convert.pointcloud import cloud_to_xyzi
 
     return points_digest(cloud_to_xyzi(msg)[0])

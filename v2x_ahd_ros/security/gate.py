@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from v2x_ahd_ros.convert.stamps import stamp_to_ns
 from v2x_ahd_ros.security.attest import attested_digest
 from v2x_ahd_ros.security.canonical import (
     KIND_CLOUD,
@@ -44,7 +45,6 @@ from v2x_ahd_ros.security.verify import AuthError, Verifier
 
 __all__ = ["TrustGate", "TrustParams", "boxes_digest", "points_digest"]
 
-NS = 1_000_000_000
 _KIND_OF_PAYLOAD = {"detections": KIND_DETECTIONS, "points": KIND_CLOUD, "feature": KIND_FEATURE}
 
 
@@ -157,7 +157,7 @@ class TrustGate:
             return None
         if not self._verify(msg, now_ns, kind, topic_agent):
             return None
-        stamp = int(msg.header.stamp.sec) * NS + int(msg.header.stamp.nanosec)
+        stamp = stamp_to_ns(msg.header.stamp)
         held = self._attested.setdefault((msg.agent_id, kind), {})
         held[stamp] = digest
         while len(held) > 32:                     # bounded: old attestations are never used

@@ -34,6 +34,7 @@ from typing import Any
 
 from cryptography.exceptions import InvalidSignature
 
+from v2x_ahd_ros.convert.stamps import NS_PER_S, stamp_to_ns
 from v2x_ahd_ros.security.canonical import KIND_FEATURE, KINDS, payload_bytes, signed_bytes
 from v2x_ahd_ros.security.keys import TrustStore, key_id, load_private_key
 
@@ -42,7 +43,7 @@ __all__ = ["AUTH_SCHEME", "AuthError", "Signer", "Verdict", "Verifier", "initial
 AUTH_SCHEME = "ed25519/1"
 _KID_BYTES = 8
 _TAG_BYTES = _KID_BYTES + 64
-NS = 1_000_000_000
+NS = NS_PER_S
 
 
 class AuthError(ValueError):
@@ -160,7 +161,7 @@ class Verifier:
         last = self._last_seq.get((agent, kind))
         if last is not None and seq <= last:
             raise AuthError("replayed", f"{what}: sequence does not rise above {last}")
-        stamp = int(msg.header.stamp.sec) * NS + int(msg.header.stamp.nanosec)
+        stamp = stamp_to_ns(msg.header.stamp)
         newest = self._newest.get((agent, kind))
         if newest is not None and newest - stamp > self.window_ns:
             raise AuthError("stale", f"{what}: stamp {stamp} ns is {(newest - stamp) / 1e9:.3f} s "

@@ -34,12 +34,13 @@ from typing import Any
 
 import numpy as np
 
+from v2x_ahd_ros.convert.stamps import NS_PER_S, stamp_to_ns
 from v2x_ahd_ros.geometry import inv_se3, quat_to_rot
 
 __all__ = ["ConnectivityError", "ExtrapolationError", "FrameUnknownError", "TfBuffer",
            "TfDataError", "TfError", "slerp"]
 
-NS = 1_000_000_000
+NS = NS_PER_S
 # tf2 refuses quaternions whose squared norm is further than this from 1 (TF_DENORMALIZED_...).
 QUAT_NORM_TOLERANCE = 1e-2
 
@@ -192,7 +193,7 @@ class TfBuffer:
         """A ``geometry_msgs/TransformStamped``-like object (rclpy, rosbags or duck-typed)."""
         try:
             st = ts.header.stamp
-            stamp = int(st.sec) * NS + int(st.nanosec)
+            stamp = stamp_to_ns(st)
             tr, rot = ts.transform.translation, ts.transform.rotation
             t = (tr.x, tr.y, tr.z)
             q = (rot.x, rot.y, rot.z, rot.w)

@@ -511,8 +511,9 @@ def _evaluate(res: DemoResult, bag: Path, out_bag: Path, det_topic: str, lat_top
     GT selection and prediction range filter, in the height-normalized ego frame), except that
     a played sweep without detections still counts, with no predictions (its GT are misses).
     """
-    from v2x_ahd_ros.bag.detections import detections_to_boxes
     from v2x_ahd_ros.bag.reader import BagReader
+    from v2x_ahd_ros.convert.detections import detections_to_boxes
+    from v2x_ahd_ros.convert.stamps import stamp_to_ns
     from v2x_ahd_ros.eval.cli import make_frame
     from v2x_ahd_ros.eval.evaluator import evaluate
     from v2x_ahd_ros.geometry import inv_se3, transform_boxes, transform_points
@@ -523,7 +524,7 @@ def _evaluate(res: DemoResult, bag: Path, out_bag: Path, det_topic: str, lat_top
     for m in rec.messages([det_topic, lat_topic]):
         msg = rec.decode(m)
         if m.topic == det_topic:
-            stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+            stamp = stamp_to_ns(msg.header.stamp)
             dets[stamp] = detections_to_boxes(msg)
         elif hasattr(msg, "data"):
             res.node_latency_ms.append(float(msg.data))

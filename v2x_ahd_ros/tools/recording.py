@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from v2x_ahd_ros.convert.stamps import stamp_to_ns
+
 __all__ = ["GT_MARKERS_TOPIC", "ViewBag", "write_view_bag"]
 
 GT_MARKERS_TOPIC = "/ground_truth/markers"
@@ -75,8 +77,7 @@ def _scenario_items(reader: Any, agents: Sequence[str], played: set[int], lo: in
         topic = conn.topic
         if topic == "/tf":
             msg = reader.deserialize(raw, conn.msgtype)
-            stamps = [tr.header.stamp.sec * 1_000_000_000 + tr.header.stamp.nanosec
-                      for tr in msg.transforms]
+            stamps = [stamp_to_ns(tr.header.stamp) for tr in msg.transforms]
             if not stamps or not any(lo <= s <= hi for s in stamps):
                 continue
             t = min(stamps)
@@ -98,7 +99,7 @@ def _gt_markers(msg: Any, stamp_ns: int, lifetime_s: float) -> bytes:
     from rclpy.serialization import serialize_message
     from visualization_msgs.msg import Marker, MarkerArray
 
-    from v2x_ahd_ros.bag.detections import detections_to_boxes
+    from v2x_ahd_ros.convert.detections import detections_to_boxes
     from v2x_ahd_ros.runtime.markers import build_marker_array, marker_dicts
 
     d = detections_to_boxes(msg)
@@ -140,7 +141,7 @@ def _recorded_items(reader: Any, skip: set[str], to_bag: _WallToBag,
             if not msg.markers:
                 continue
             st = msg.markers[0].header.stamp
-            t_bag = st.sec * 1_000_000_000 + st.nanosec
+            t_bag = stamp_to_ns(st)
         elif conn.msgtype == "vision_msgs/msg/Detection3DArray":
             t_bag = _stamp_of_header(raw)
         else:
