@@ -254,11 +254,37 @@ def test_specs_for_bag(tiny_bag_and_ckpt: tuple[Path, Path], tmp_path: Path) -> 
     assert sorted(trust.agents) == ["cav_0", "rsu_0"] and "signing_key" not in specs[2].params
 
 
+def test_specs_wait_for_the_points_topic_the_params_file_sets(
+        tiny_bag_and_ckpt: tuple[Path, Path], tmp_path: Path) -> None:
+    bag, ckpt = tiny_bag_and_ckpt
+    specs = node_specs_for_bag(bag, ckpt)
+    assert [s.subscribes for s in specs[:2]] == [("/cav_0/lidar/points",),
+                                                ("/rsu_0/lidar/points",)]
+    # A relative name for every encoder, an absolute one for rsu_0 alone (the later entry wins).
+    pfile = tmp_path / "p.yaml"
+    pfile.write_text("/**/encoder_node:\n  ros__parameters:\n    points_topic: lidar/raw\n"
+                     "/rsu_0/encoder_node:\n  ros__parameters:\n    points_topic: /velodyne\n"
+                     "/**/fusion_node:\n  ros__parameters:\n    points_topic: /not_mine\n")
+    specs = node_specs_for_bag(bag, ckpt, params_file=pfile)
+    assert [s.subscribes for s in specs[:2]] == [("/cav_0/lidar/raw",), ("/velodyne",)]
+    assert "points_topic" not in specs[0].params          # the file's value is left to the file
+    # -p on the command line beats the file, as rcl applies it after --params-file.
+    specs = node_specs_for_bag(bag, ckpt, params_file=pfile,
+                               encoder_params={"points_topic": "~/pts"})
+    assert [s.subscribes for s in specs[:2]] == [("/cav_0/encoder_node/pts",),
+                                                ("/rsu_0/encoder_node/pts",)]
+
+
 def test_launch_cli_real_nodes_sigint_exit_0(tiny_bag_and_ckpt: tuple[Path, Path],
                                             tmp_path: Path) -> None:
     bag, ckpt = tiny_bag_and_ckpt
+    # points_topic renamed in the params file: --wait-ready waits for the renamed subscription
+    # (it used to wait for the bag's /<agent>/lidar/points until the timeout).
+    pfile = tmp_path / "p.yaml"
+    pfile.write_text("/**/encoder_node:\n  ros__parameters:\n    points_topic: lidar/renamed\n")
     proc = _launch_cli("--bag", str(bag), "--checkpoint", str(ckpt), "--wait-ready", "150",
-                       "--keys", str(tmp_path / "keys"), domain=_domain(4))
+                       "--params", str(pfile), "--keys", str(tmp_path / "keys"),
+                       domain=_domain(4))
     lines, pump = _pump_until(proc, "[launch] ready:", 160)
     text = "\n".join(lines)
     assert "[launch] ready: 3 nodes" in text, text

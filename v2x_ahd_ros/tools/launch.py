@@ -366,6 +366,48 @@ class Launcher:
         return missing
 
 
+def _key_matches(key: str, fqn: str) -> bool:
+    """Does a params-file node key match the node's fully qualified name? As rcl reads them:
+    a key without a leading slash is absolute, ``/**`` stands for any namespaces, ``*`` for one
+    token (``/**``, ``/**/encoder_node``, ``/cav_0/encoder_node``)."""
+    import re
+
+    toks = key.strip().strip("/").split("/")
+    pat = "".join("(/[^/]+)*" if t == "**" else "/[^/]+" if t == "*" else "/" + re.escape(t)
+                  for t in toks)
+    return re.fullmatch(pat, fqn) is not None
+
+
+def params_file_value(path: str | Path | None, namespace: str, node_name: str,
+                      name: str) -> Any:
+    """The value a node (``namespace``/``node_name``) gets for parameter ``name`` from a ROS
+    params file (later matching entries win, as in rcl), or None when the file does not set it."""
+    if path is None:
+        return None
+    import yaml
+
+    doc = yaml.safe_load(Path(path).read_text()) or {}
+    fqn = namespace.rstrip("/") + "/" + node_name
+    value = None
+    for key, body in (doc.items() if isinstance(doc, dict) else ()):
+        if not isinstance(body, dict) or not _key_matches(str(key), fqn):
+            continue
+        values = body.get("ros__parameters") or {}
+        if isinstance(values, dict) and name in values:
+            value = values[name]
+    return value
+
+
+def resolve_topic(topic: str, namespace: str, node_name: str) -> str:
+    """A topic name as the node resolves it: absolute, ``~/x`` (private) or relative."""
+    ns = namespace.rstrip("/")
+    if topic.startswith("/"):
+        return topic
+    if topic.startswith("~"):
+        return f"{ns}/{node_name}/{topic[1:].lstrip('/')}"
+    return f"{ns}/{topic}"
+
+
 def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequence[str] = (),
                        mode: str = "intermediate", params_file: str | Path | None = None,
                        only_agents: Sequence[str] | None = None,
@@ -414,14 +456,26 @@ def node_specs_for_bag(bag: str | Path, checkpoint: str | Path, *, egos: Sequenc
         trust = {"trust_file": str(trust_path(keys_dir).resolve())}
     specs = []
     for a in agents:
+        # The cloud topic the encoder will really subscribe to (what --wait-ready waits for):
+        # -p points_topic (encoder_params) > the params file > the bag's agent list. The node's
+        # own default is /<agent>/lidar/points, so a bag naming another topic passes it on.
+        ns = f"/{a.name}"
+        extra: dict[str, Any] = {}
+        topic = (encoder_params or {}).get("points_topic") or params_file_value(
+            pfile, ns, "encoder_node", "points_topic")
+        if not topic:
+            topic = a.points_topic
+            if topic != f"/{a.name}/lidar/points":
+                extra["points_topic"] = topic
+        topic = resolve_topic(str(topic), ns, "encoder_node")
         specs.append(NodeSpec(
-            label=f"encoder {a.name}", module=ENCODER_MODULE, namespace=f"/{a.name}",
+            label=f"encoder {a.name}", module=ENCODER_MODULE, namespace=ns,
             node_name="encoder_node", params_file=pfile,
             params={"agent_id": a.name, "agent_type": int(a.agent_type),
                     "sensor_height": float(a.sensor_height), "mode": mode,
-                    "checkpoint": ckpt, "autostart": not managed, **keys.get(a.name, {}),
-                    **(encoder_params or {})},
-            subscribes=(a.points_topic,), managed=managed))
+                    "checkpoint": ckpt, "autostart": not managed, **extra,
+                    **keys.get(a.name, {}), **(encoder_params or {})},
+            subscribes=(topic,), managed=managed))
     for ego in egos:
         specs.append(NodeSpec(
             label=f"fusion {ego}", module=FUSION_MODULE, namespace=f"/{ego}",
