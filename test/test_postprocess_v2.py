@@ -77,3 +77,82 @@ def test_model_predict_drops_the_ego_car_for_vehicle_egos_only() -> None:
     assert stats["on_ego_footprint"] >= 1
     rsu = model.predict(head, ego_vehicle=[False])[0]
     assert len(rsu) == 2
+
+
+def _head_with_boxes(model, boxes: np.ndarray):
+    """A head output whose decoded boxes are exactly ``boxes`` (the positive anchors of their
+    targets, score ~1): post-processing, not a trained model, is under test."""
+    import torch
+
+    from v2x_ahd_ros.model.head import HeadOutput
+
+    t = model.targets([torch.tensor(boxes, dtype=torch.float32)])
+    h, w = V2.feature_hw
+    a = V2.anchors.num_anchors
+    cls = ((t.labels[0] == 1).float() * 40 - 20).view(1, h, w, a).permute(0, 3, 1, 2)
+    reg = t.reg[0].view(1, h, w, a * 7).permute(0, 3, 1, 2)
+    dr = torch.nn.functional.one_hot(t.dir[0], 2).float().view(1, h, w, a * 2) * 10
+    return HeadOutput(cls.contiguous(), reg.contiguous(), dr.permute(0, 3, 1, 2).contiguous())
+
+
+@pytest.mark.parametrize("agent_type", [0, 1])
+def test_ego_stages_take_the_ego_type_from_the_ego_input(agent_type: int) -> None:
+    """Intermediate / none / ModelRunner.fuse_detect: the ego's agent type in EgoInput decides;
+    a vehicle ego drops (and counts) the box at its origin, a roadside unit keeps it."""
+    import torch
+
+    from v2x_ahd_ros.model.detector import V2XAHD
+    from v2x_ahd_ros.model.stages import EgoInput
+
+    model = V2XAHD(V2, with_teacher=False).eval()
+    stats: dict[str, int] = {}
+    stages = {s.name: s.fn for s in model.ego_stages(stats=stats)}
+    inp = EgoInput(torch.zeros(2, *model.wire_shape), torch.tensor([2]),
+                   torch.eye(4).expand(2, 4, 4), torch.tensor([agent_type, 0]))
+    with torch.no_grad():
+        stages["decode"](inp)                     # the real decode stage reads the ego's type
+        dets = stages["postprocess"](_head_with_boxes(model, BOXES[:2]))[0]
+    origin = (dets.boxes[:, :2].norm(dim=1) < 0.5).any().item()
+    assert origin == (agent_type == 1) and len(dets) == (2 if agent_type == 1 else 1)
+    # counted before NMS: every positive anchor of the ego's car is one dropped candidate
+    assert (stats.get("on_ego_footprint", 0) >= 1) == (agent_type == 0)
+
+
+def test_early_stages_skip_the_footprint_for_a_roadside_ego() -> None:
+    import torch
+
+    from v2x_ahd_ros.model.detector import V2XAHD
+
+    model = V2XAHD(V2, with_teacher=False).eval()
+    head = _head_with_boxes(model, BOXES[:2])
+    for veh, n in ((True, 1), (False, 2)):
+        stats: dict[str, int] = {}
+        post = model.early_stages(ego_vehicle=[veh], stats=stats)[-1]
+        assert post.name == "postprocess"
+        with torch.no_grad():
+            assert len(post.fn(head)[0]) == n
+        assert (stats.get("on_ego_footprint", 0) >= 1) == veh
+
+
+def test_late_combine_keeps_a_roadside_egos_origin_and_counts_a_vehicles() -> None:
+    """Late fusion's ego side (no model): a neighbour's box on the ego's origin is the ego's
+    own car for a vehicle ego (dropped, counted in the timings' counts for diagnostics), a
+    real object for a roadside unit (kept)."""
+    from v2x_ahd_ros.model.stages import Timings
+    from v2x_ahd_ros.strategy import get_strategy
+    from v2x_ahd_ros.strategy.base import Contribution
+
+    late = get_strategy("late")
+    T = np.stack([np.eye(4), np.eye(4)])
+    T[1, 0, 3] = 10.0                              # the neighbour 10 m ahead saw both boxes
+    nb = BOXES[:2].copy()
+    nb[:, 0] -= 10.0
+    nb[:, 2] += V2.grid.ref_sensor_height - 1.8    # true frames: both sensors at 1.8 m
+    for ego_type, n, dropped in ((0, 1, 1), (1, 2, 0)):
+        group = [Contribution("ego", 0, np.eye(4), (np.zeros((0, 7)), np.zeros(0)),
+                              agent_type=ego_type),
+                 Contribution("cav_1", 0, np.eye(4), (nb, SCORES[:2]))]
+        tm = Timings()
+        boxes, scores = late.combine(None, V2, group, T, 1.8, tm)
+        assert len(boxes) == n and tm.counts.get("on_ego_footprint", 0) == dropped
+        assert (np.linalg.norm(boxes[:, :2], axis=1) < 0.5).any() == (ego_type == 1)

@@ -136,17 +136,29 @@ class V2XAHD(nn.Module):
         """The method uses the shared warp + ``fuse`` (no own ``forward``): warp is a stage."""
         return type(self.fusion).forward is FusionBase.forward
 
-    def ego_stages(self, *, with_postprocess: bool = True) -> list[Stage]:
-        """EgoInput -> list[Detections] (or HeadOutput without post-processing)."""
+    def ego_stages(self, *, with_postprocess: bool = True,
+                   stats: dict[str, int] | None = None) -> list[Stage]:
+        """EgoInput -> list[Detections] (or HeadOutput without post-processing).
+
+        Post-processing skips the ego-footprint filter for a roadside-unit ego (its
+        ``EgoInput.agent_types``) and counts the boxes it drops in ``stats`` (when given).
+        """
+        ego_vehicle: list[list[bool] | None] = [None]   # set by "decode" for "postprocess"
+
+        def decode(inp: EgoInput) -> FusionInput:
+            ego_vehicle[0] = inp.ego_vehicle()
+            return self._decode_stage(inp)
+
         if self.splits_warp:
-            stages = [Stage("decode", self._decode_stage),
+            stages = [Stage("decode", decode),
                       Stage("warp", lambda fi: Warped(*self.fusion.warp_and_regroup(fi))),
                       Stage("fuse", self._fuse_warped)]
         else:
-            stages = [Stage("decode", self._decode_stage), Stage("fuse", self._fuse_whole)]
+            stages = [Stage("decode", decode), Stage("fuse", self._fuse_whole)]
         stages.append(Stage("head", self.head))
         if with_postprocess:
-            stages.append(Stage("postprocess", self.predict))
+            stages.append(Stage("postprocess",
+                                lambda h: self.predict(h, ego_vehicle[0], stats)))
         return stages
 
     def _early_encoder(self, pts_bsz: tuple[Tensor, int]) -> Tensor:
@@ -155,12 +167,16 @@ class V2XAHD(nn.Module):
         pts, bsz = pts_bsz
         return self.teacher(pts.to(self.anchors.device), bsz).feature
 
-    def early_stages(self, *, with_postprocess: bool = True) -> list[Stage]:
-        """(fused points (Q, 5), batch size) -> list[Detections]: the teacher (early fusion)."""
+    def early_stages(self, *, with_postprocess: bool = True, ego_vehicle: Any = None,
+                     stats: dict[str, int] | None = None) -> list[Stage]:
+        """(fused points (Q, 5), batch size) -> list[Detections]: the teacher (early fusion).
+
+        ``ego_vehicle``: one bool per sample (None: all vehicles), as in :meth:`predict`."""
         stages = [Stage("early_encoder", self._early_encoder),
                   Stage("early_head", self.teacher_head if self.has_teacher else self._no_head)]
         if with_postprocess:
-            stages.append(Stage("postprocess", self.predict))
+            stages.append(Stage("postprocess",
+                                lambda h: self.predict(h, ego_vehicle, stats)))
         return stages
 
     def _no_head(self, x: Tensor) -> HeadOutput:  # pragma: no cover - guarded by the encoder

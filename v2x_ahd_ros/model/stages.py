@@ -30,10 +30,12 @@ class Stage(NamedTuple):
 class Timings:
     """Wall-clock milliseconds per stage name (summed over repeated calls in one record); with
     ``cpu=True`` also the process CPU time (all torch threads) under ``<stage>/cpu``, which is
-    robust on a shared, loaded host."""
+    robust on a shared, loaded host. ``counts``: post-processing drops by reason (e.g.
+    ``on_ego_footprint``), for the node's diagnostics."""
 
     ms: dict[str, float] = field(default_factory=dict)
     cpu: bool = False
+    counts: dict[str, int] = field(default_factory=dict)
 
     def add(self, key: str, ms: float) -> None:
         self.ms[key] = self.ms.get(key, 0.0) + ms
@@ -57,6 +59,14 @@ class EgoInput:
     T_ego_agent: Tensor             # (sum A, 4, 4)
     agent_types: Tensor | None = None   # (sum A,) int64; None = vehicles
     time_delay: Tensor | None = None    # (sum A,) float32 s; None = 0
+
+    def ego_vehicle(self) -> list[bool] | None:
+        """Per sample: is the ego (first agent) a vehicle? Roadside units (type 1) have no
+        footprint to drop; None when the agent types are unknown (all vehicles)."""
+        if self.agent_types is None:
+            return None
+        start = torch.cumsum(self.record_len, 0) - self.record_len
+        return (self.agent_types.to(start.device)[start] != 1).tolist()
 
 
 @dataclass

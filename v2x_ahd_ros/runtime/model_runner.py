@@ -134,7 +134,8 @@ class ModelRunner:
                     agent_types: Sequence[int] | None = None,
                     time_delay: Sequence[float] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Wire maps (ego first) + (A, 4, 4) [+ agent types, delays in s] -> boxes in the true
-        ego sensor frame, scores."""
+        ego sensor frame, scores. A roadside-unit ego (``agent_types[0] == 1``) keeps boxes on
+        its origin; a vehicle ego's footprint drops are counted in ``timings.counts``."""
         dev = self.device
         x = torch.from_numpy(np.stack(maps).astype(np.float32)).to(dev)
         inp = EgoInput(
@@ -144,19 +145,27 @@ class ModelRunner:
                                                              device=dev),
             None if time_delay is None else torch.as_tensor(np.asarray(time_delay, np.float32),
                                                             device=dev))
-        dets = run_stages(self.model.ego_stages(), inp, timings, dev)
+        stats = None if timings is None else timings.counts
+        dets = run_stages(self.model.ego_stages(stats=stats), inp, timings, dev)
         return self._boxes(dets, ego_sensor_height)
 
     def detect_local(self, points: np.ndarray, sensor_height: float,
-                     timings: Timings | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Single-agent detection on its own view (late fusion's per-agent detector)."""
+                     timings: Timings | None = None, *,
+                     agent_type: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Single-agent detection on its own view (late fusion's per-agent detector); a
+        roadside unit (``agent_type`` 1) has no footprint of its own to drop."""
         m = wire_roundtrip(self.encode(points, sensor_height, timings), self.wire_dtype)
-        return self.fuse_detect([m], np.eye(4)[None], sensor_height, timings)
+        return self.fuse_detect([m], np.eye(4)[None], sensor_height, timings,
+                                agent_types=[int(agent_type)])
 
     @torch.inference_mode()
     def detect_early(self, points_ego: np.ndarray, ego_sensor_height: float,
-                     timings: Timings | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 4) points of all agents in the true ego sensor frame -> boxes, scores."""
+                     timings: Timings | None = None, *,
+                     ego_vehicle: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 4) points of all agents in the true ego sensor frame -> boxes, scores
+        (``ego_vehicle`` False: a roadside-unit ego, no footprint filter)."""
         pts = self._with_index([self._shift(points_ego, ego_sensor_height)])
-        dets = run_stages(self.model.early_stages(), (pts, 1), timings, self.device)
+        stages = self.model.early_stages(ego_vehicle=[bool(ego_vehicle)],
+                                         stats=None if timings is None else timings.counts)
+        dets = run_stages(stages, (pts, 1), timings, self.device)
         return self._boxes(dets, ego_sensor_height)

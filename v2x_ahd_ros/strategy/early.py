@@ -28,9 +28,18 @@ class EarlyStrategy(Strategy):
                 ego_sensor_height: float, timings: Any = None) -> tuple[np.ndarray, np.ndarray]:
         pts = np.concatenate([transform_points(T, c.payload)
                               for T, c in zip(T_ego, group, strict=True)])
-        return runner.detect_early(pts, ego_sensor_height, timings)
+        return runner.detect_early(pts, ego_sensor_height, timings,
+                                   ego_vehicle=int(group[0].agent_type) != 1)
 
     def detect_batch(self, model: Any, batch: Any) -> list[Any]:
+        import torch
+
         from v2x_ahd_ros.model.stages import run_stages
 
-        return run_stages(model.early_stages(), (batch.fused_points, int(batch.record_len.numel())))
+        rl = batch.record_len
+        types = getattr(batch, "agent_types", None)
+        # The fused cloud is in the ego's frame: a roadside-unit ego has no footprint to drop.
+        ego_vehicle = None if types is None else \
+            (types.cpu()[torch.cumsum(rl, 0).cpu() - rl.cpu()] != 1).tolist()
+        return run_stages(model.early_stages(ego_vehicle=ego_vehicle),
+                          (batch.fused_points, int(rl.numel())))

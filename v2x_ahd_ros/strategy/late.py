@@ -18,10 +18,13 @@ from .intermediate import encode_batch, fuse_batch
 
 
 def merge_boxes(dets: Sequence[tuple[np.ndarray, np.ndarray]], T_ego_agent: np.ndarray,
-                head_cfg: Any, grid: Any, z_shift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                head_cfg: Any, grid: Any, z_shift: float = 0.0, *, ego_vehicle: bool = True,
+                stats: dict[str, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Each agent's (boxes (K, 7), scores (K,)) in its own frame -> moved by its T_ego_agent
     (A, 4, 4), shifted by ``z_shift`` into the height-normalized ego frame (post-processing's
-    z-range test lives there), post-processed together, shifted back. float64 numpy out."""
+    z-range test lives there), post-processed together, shifted back. float64 numpy out.
+    ``ego_vehicle`` False (a roadside-unit ego) skips the ego-footprint filter; ``stats`` gets
+    ``on_ego_footprint`` += the boxes it dropped."""
     from v2x_ahd_ros.model.postprocess import postprocess
 
     moved = [transform_boxes(T, np.asarray(b, np.float64).reshape(-1, 7))
@@ -32,7 +35,8 @@ def merge_boxes(dets: Sequence[tuple[np.ndarray, np.ndarray]], T_ego_agent: np.n
     if len(boxes) == 0:
         return boxes.reshape(0, 7), scores.reshape(0)
     boxes[:, 2] += z_shift
-    boxes, scores = postprocess(boxes, scores, head_cfg, grid)
+    boxes, scores = postprocess(boxes, scores, head_cfg, grid, ego_vehicle=ego_vehicle,
+                                stats=stats)
     boxes = np.array(boxes, dtype=np.float64).reshape(-1, 7)
     boxes[:, 2] -= z_shift
     return boxes, np.asarray(scores, dtype=np.float64).reshape(-1)
@@ -47,14 +51,17 @@ class LateStrategy(Strategy):
     ego_warmup = ()
 
     def share(self, runner: Any, sweep: AgentSweep, spec: Any, timings: Any = None) -> Shared:
-        boxes, scores = runner.detect_local(sweep.points, sweep.sensor_height, timings)
+        boxes, scores = runner.detect_local(sweep.points, sweep.sensor_height, timings,
+                                            agent_type=sweep.agent_type)
         return Shared(boxes=boxes, scores=scores)
 
     def combine(self, runner: Any, cfg: Any, group: Sequence[Contribution], T_ego: np.ndarray,
                 ego_sensor_height: float, timings: Any = None) -> tuple[np.ndarray, np.ndarray]:
         # Shared boxes are in each agent's true sensor frame: the full relative pose moves them.
         return merge_boxes([c.payload for c in group], T_ego, cfg.head, cfg.grid,
-                           ego_sensor_height - cfg.grid.ref_sensor_height)
+                           ego_sensor_height - cfg.grid.ref_sensor_height,
+                           ego_vehicle=int(group[0].agent_type) != 1,
+                           stats=None if timings is None else timings.counts)
 
     def detect_batch(self, model: Any, batch: Any) -> list[Any]:
         import torch
@@ -72,11 +79,14 @@ class LateStrategy(Strategy):
         # one reference height: only the planar part of the pose moves them (z translation 0).
         T = batch.T_ego_agent.detach().cpu().double().numpy().copy()
         T[:, 2, 3] = 0.0
+        ego_types = [0] * len(rl) if types is None else \
+            types.cpu()[torch.cumsum(rl, 0).cpu() - rl.cpu()].tolist()
         out, s0 = [], 0
-        for k in rl.tolist():
+        for k, ego_type in zip(rl.tolist(), ego_types, strict=True):
             dets = [(d.boxes.detach().cpu().double().numpy(), d.scores.detach().cpu().numpy())
                     for d in per_agent[s0:s0 + k]]
-            bx, sc = merge_boxes(dets, T[s0:s0 + k], model.cfg.head, model.grid)
+            bx, sc = merge_boxes(dets, T[s0:s0 + k], model.cfg.head, model.grid,
+                                 ego_vehicle=int(ego_type) != 1)
             out.append(Detections(torch.as_tensor(bx, dtype=torch.float32, device=dev),
                                   torch.as_tensor(sc, dtype=torch.float32, device=dev)))
             s0 += k
