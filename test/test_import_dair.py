@@ -186,7 +186,11 @@ def test_imported_dair_trains_one_step_and_evaluates(tmp_path: Path) -> None:
                        "--device", "cpu", "--threads", "1"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["iterations"] == 1 and summary["skipped"]["unreadable_samples"] == 0
-    assert eval_main(["--checkpoint", str(out / "last.pt"), "--bags", str(bag),
-                      "--out-json", str(tmp_path / "eval.json")]) == 0
-    rep = json.loads((tmp_path / "eval.json").read_text())
-    assert rep["counts"]["frames"] == 3 and rep["counts"]["gt"] > 0, rep["counts"]
+    # Inside the tiny grid the only vehicle is the ego's own car: protocol opencood scores it,
+    # protocol v2 (the default) knows it is the ego and scores nothing.
+    for protocol, n_gt in (("opencood", 3), ("v2", 0)):
+        js = tmp_path / f"eval_{protocol}.json"
+        assert eval_main(["--checkpoint", str(out / "last.pt"), "--bags", str(bag),
+                          "--protocol", protocol, "--out-json", str(js)]) == 0
+        rep = json.loads(js.read_text())
+        assert rep["counts"]["frames"] == 3 and rep["counts"]["gt"] == n_gt, rep["counts"]
