@@ -260,3 +260,26 @@ def test_offset_beam_windows_cover_every_hit(name: str) -> None:
     assert want <= set(zip(r.tolist(), p.tolist(), strict=True))
     # and the windows are not the whole sweep: far fewer pairs than rays x boxes
     assert len(r) < 0.2 * n * len(boxes)
+
+
+def test_beam_origins_raise_the_lasers() -> None:
+    # Lasers mounted above the frame origin: flat-ground returns still lie on the ground in the
+    # frame, but each ring meets it farther out (by dz / tan|el|).
+    base = replace(PRESETS["hdl64e"], range_noise_std=0.0, range_noise_per_m=0.0, range_res=0.0,
+                   dropout=0.0)
+    high = replace(base, beam_origin_z=(0.2,) * 64)
+    pose = np.eye(4)
+    pose[2, 3] = 1.73
+    r0 = cast(base, pose, Scene(ground_refl=lambda xy: np.full(len(xy), 0.9)),
+              np.random.default_rng(0))
+    r1 = cast(high, pose, Scene(ground_refl=lambda xy: np.full(len(xy), 0.9)),
+              np.random.default_rng(0))
+    for sw in (r0, r1):
+        assert np.allclose(sw.points[:, 2], -1.73, atol=1e-3)
+    ring = 0
+    el = abs(base.elevations()[ring])
+    d0 = np.hypot(*r0.points[r0.ring == ring, :2].T).mean()
+    d1 = np.hypot(*r1.points[r1.ring == ring, :2].T).mean()
+    assert d1 - d0 == pytest.approx(0.2 / np.tan(el), rel=0.02)
+    with pytest.raises(ValueError, match="beam origins"):
+        replace(base, beam_origin_z=(0.2,) * 3)

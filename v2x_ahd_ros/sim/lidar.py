@@ -160,7 +160,8 @@ class Sweep:
 
 def _windows(sensor: SensorModel, origin: np.ndarray, yaw: float, cxy: np.ndarray,
              rad: np.ndarray, z0: np.ndarray, z1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Candidate (ray, primitive) pairs from each primitive's bounding cylinder footprint."""
+    """Candidate (ray, primitive) pairs from each primitive's bounding cylinder footprint
+    (the elevation window covers every laser's origin height, ``sensor.beam_z()``)."""
     k = len(cxy)
     if k == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -176,6 +177,11 @@ def _windows(sensor: SensorModel, origin: np.ndarray, yaw: float, cxy: np.ndarra
     dmin, dmax = np.maximum(d - rad, 0.05), d + rad
     lo = np.minimum(np.arctan2(z0 - origin[2], dmin), np.arctan2(z0 - origin[2], dmax))
     hi = np.maximum(np.arctan2(z1 - origin[2], dmin), np.arctan2(z1 - origin[2], dmax))
+    bz = sensor.beam_z()
+    if bz.any():     # lasers above the frame origin see a primitive lower
+        zlo, zhi = origin[2] + bz.min(), origin[2] + bz.max()
+        lo = np.minimum(lo, np.minimum(np.arctan2(z0 - zhi, dmin), np.arctan2(z0 - zhi, dmax)))
+        hi = np.maximum(hi, np.maximum(np.arctan2(z1 - zlo, dmin), np.arctan2(z1 - zlo, dmax)))
     lo = np.where(inside, -np.pi, lo)
     hi = np.where(inside, np.pi, hi)
     if sensor.elevation_table is None:
@@ -296,7 +302,7 @@ def _hit_spheres(o: np.ndarray, dirs: np.ndarray, ray: np.ndarray, prim: np.ndar
                  sph: np.ndarray) -> np.ndarray:
     sp = sph[prim]
     d = dirs[ray]
-    oc = o[None, :] - sp[:, :3]
+    oc = np.stack([o[0] - sp[:, 0], o[1] - sp[:, 1], o[2] - sp[:, 2]], axis=1)
     b = (oc * d).sum(1)
     c = (oc ** 2).sum(1) - sp[:, 3] ** 2
     disc = b ** 2 - c
@@ -305,9 +311,10 @@ def _hit_spheres(o: np.ndarray, dirs: np.ndarray, ray: np.ndarray, prim: np.ndar
     return np.where((disc >= 0) & (t > 1e-6), t, np.inf)
 
 
-def _hit_heightfield(o: np.ndarray, dirs: np.ndarray, ground: Ground, t_max: float
-                     ) -> np.ndarray:
-    """Distance to the height field along each ray (inf = none within ``t_max``)."""
+def _hit_heightfield(o: np.ndarray, dirs: np.ndarray, ground: Ground, t_max: float,
+                     ray_dz: np.ndarray | None = None) -> np.ndarray:
+    """Distance to the height field along each ray (inf = none within ``t_max``); ``ray_dz``:
+    per ray, its laser's origin height above ``o``."""
     out = np.full(len(dirs), np.inf)
     cand = np.flatnonzero(dirs[:, 2] < -1e-4)
     if len(cand) == 0:
@@ -316,12 +323,13 @@ def _hit_heightfield(o: np.ndarray, dirs: np.ndarray, ground: Ground, t_max: flo
     dz = d[:, 2]
     h0 = float(np.asarray(ground.height(o[None, :2]), dtype=np.float64).reshape(-1)[0])
     cap = 2.0 * t_max
+    oz = o[2] if ray_dz is None else o[2] + ray_dz[cand]
 
     def f(t: np.ndarray) -> np.ndarray:
         xy = o[None, :2] + d[:, :2] * t[:, None]
-        return o[2] + dz * t - np.asarray(ground.height(xy), dtype=np.float64).reshape(-1)
+        return oz + dz * t - np.asarray(ground.height(xy), dtype=np.float64).reshape(-1)
 
-    ta = np.clip((o[2] - h0) / -dz, 0.0, cap)
+    ta = np.clip((oz - h0) / -dz, 0.0, cap)
     fa = f(ta)
     tb = np.clip(ta - fa / dz, 0.0, cap)          # one fixed-point step (ignores the slope)
     fb = f(tb)
@@ -380,11 +388,21 @@ def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.ra
     dirs[:, 1] = sz * d_s[:, 0] + cz * d_s[:, 1]
     dirs[:, 2] = d_s[:, 2]
     n = len(dirs)
+    bz = sensor.beam_z()
+    # Per-laser origins (lasers above the frame origin): every ray's origin height, used
+    # wherever a ray meets a surface; None keeps the single-origin path (legacy, bit for bit).
+    ray_dz = np.repeat(bz, sensor.n_azimuth) if bz.any() else None
+
+    def org(r: np.ndarray) -> np.ndarray | tuple:
+        """The origin of rays ``r``: ``o`` or (x, y, z per ray)."""
+        return o if ray_dz is None else (o[0], o[1], o[2] + ray_dz[r])
+
     if scene.ground is None:
+        oz = o[2] if ray_dz is None else o[2] + ray_dz
         with np.errstate(divide="ignore", invalid="ignore"):
-            t_ground = np.where(dirs[:, 2] < 0, -o[2] / dirs[:, 2], np.inf)
+            t_ground = np.where(dirs[:, 2] < 0, -oz / dirs[:, 2], np.inf)
     else:
-        t_ground = _hit_heightfield(o, dirs, scene.ground, sensor.max_range)
+        t_ground = _hit_heightfield(o, dirs, scene.ground, sensor.max_range, ray_dz)
     best = t_ground.copy()
     owner = np.where(np.isfinite(t_ground), GROUND, NONE).astype(np.int64)
 
@@ -409,7 +427,7 @@ def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.ra
             keep = ~np.isin(p, exclude_boxes)
             r, p = r[keep], p[keep]
         rays.append(r)
-        ts.append(passes(_hit_boxes(o, dirs, r, p, bx), p))
+        ts.append(passes(_hit_boxes(org(r), dirs, r, p, bx), p))
         gids.append(p)
     if nc:
         cy = scene.cylinders
@@ -418,13 +436,13 @@ def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.ra
             keep = ~np.isin(p, exclude_cylinders)
             r, p = r[keep], p[keep]
         rays.append(r)
-        ts.append(passes(_hit_cylinders(o, dirs, r, p, cy), p + nb))
+        ts.append(passes(_hit_cylinders(org(r), dirs, r, p, cy), p + nb))
         gids.append(p + nb)
     if len(scene.spheres):
         sp = scene.spheres
         r, p = _windows(sensor, o, yaw, sp[:, :2], sp[:, 3], sp[:, 2] - sp[:, 3],
                         sp[:, 2] + sp[:, 3])
-        t = _hit_spheres(o, dirs, r, p, sp)
+        t = _hit_spheres(org(r), dirs, r, p, sp)
         # Foliage is porous: some rays pass through a crown (legacy: sph_hit_prob).
         m = mats[p + nb + nc]
         u = rng.random(len(t))
@@ -475,13 +493,16 @@ def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.ra
             if len(sel) == 0:
                 continue
             d = dirs[idx[sel]]
+            os_ = org(idx[sel])
             if kind == "box":
-                cos[sel] = _box_cos(o, d, scene.boxes[g[sel]])
+                cos[sel] = _box_cos(os_, d, scene.boxes[g[sel]])
             elif kind == "cyl":
-                cos[sel] = _cyl_cos(o, d, scene.cylinders[g[sel] - nb], t[sel])
+                cos[sel] = _cyl_cos(os_, d, scene.cylinders[g[sel] - nb], t[sel])
             else:
                 c = scene.spheres[g[sel] - nb - nc]
-                hp = o[None, :] + d * t[sel, None] - c[:, :3]
+                hp = np.asarray(os_, dtype=np.float64) if ray_dz is None else np.column_stack(
+                    np.broadcast_arrays(*os_))
+                hp = hp + d * t[sel, None] - c[:, :3]
                 cos[sel] = np.abs((hp * d).sum(1)) / np.maximum(c[:, 3], 1e-9)
         pts, inten, keep = _physics_effects(sensor, d_s, idx, t, refl, mat, cos, rng)
 
@@ -561,6 +582,9 @@ def _physics_effects(sensor: SensorModel, d_s: np.ndarray, idx: np.ndarray, t: n
     if sensor.range_res > 0:
         r = np.round(r / sensor.range_res) * sensor.range_res
     pts = d_s[idx] * r[:, None]
+    bz = sensor.beam_z()
+    if bz.any():                                      # each laser's own origin
+        pts[:, 2] += bz[idx // sensor.n_azimuth]
     comp = np.minimum(1.0, (sensor.intensity_range_comp / np.maximum(t, 0.1)) ** 2)
     gain = sensor.intensity_gain * sensor.beam_gains()[idx // sensor.n_azimuth]
     inten = gain * refl * cosk * comp - sensor.intensity_offset

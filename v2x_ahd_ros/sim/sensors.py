@@ -75,6 +75,9 @@ class SensorModel:
     intensity_range_comp: float = 30.0  # m: the sensor compensates 1/r^2 up to this range
     mount_height: float = 1.8          # m above ground, typical for this sensor
     beam_gain_spread: float = 0.0      # per-laser intensity gain spread (uncalibrated units)
+    # m, each laser's height above the frame origin (same order as elevation_table): a unit's
+    # lasers sit in blocks above / below its reference point (None: all at the origin)
+    beam_origin_z: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.elevation_table is not None:
@@ -83,6 +86,8 @@ class SensorModel:
                                  f"for {self.n_beams} beams")
             if self.azimuth_offsets is not None and len(self.azimuth_offsets) != self.n_beams:
                 raise ValueError(f"sensor {self.name}: azimuth offsets must match the beams")
+            if self.beam_origin_z is not None and len(self.beam_origin_z) != self.n_beams:
+                raise ValueError(f"sensor {self.name}: beam origins must match the beams")
             if len(set(self.elevation_table)) != self.n_beams:
                 raise ValueError(f"sensor {self.name}: duplicate beam elevations")
         if self.n_beams < 1 or not self.fov_up_deg > self.fov_down_deg:
@@ -116,6 +121,12 @@ class SensorModel:
         if self.elevation_table is None or self.azimuth_offsets is None:
             return np.zeros(self.n_beams)
         return np.deg2rad(np.asarray(self.azimuth_offsets, dtype=np.float64)[self._order()])
+
+    def beam_z(self) -> np.ndarray:
+        """(n_beams,) m, each laser's origin height above the frame origin, ring order."""
+        if self.elevation_table is None or self.beam_origin_z is None:
+            return np.zeros(self.n_beams)
+        return np.asarray(self.beam_origin_z, dtype=np.float64)[self._order()]
 
     def beam_gains(self) -> np.ndarray:
         """(n_beams,) multiplicative intensity gain per laser, fixed per sensor model (a unit's
