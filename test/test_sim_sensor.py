@@ -283,3 +283,46 @@ def test_beam_origins_raise_the_lasers() -> None:
     assert d1 - d0 == pytest.approx(0.2 / np.tan(el), rel=0.02)
     with pytest.raises(ValueError, match="beam origins"):
         replace(base, beam_origin_z=(0.2,) * 3)
+
+
+
+def test_glass_cabin_has_two_panes() -> None:
+    # A ray through a glazed box crosses two panes (pass 0.6 each): about 0.36 of the rays in
+    # its window reach the wall behind, not 0.6 as through a single pane.
+    s = replace(PRESETS["hdl64e"], dropout=0.0)
+    glass = [10.0, 0.0, 1.73, 2.0, 3.0, 1.0, 0.0]
+    wall = [20.0, 0.0, 1.73, 0.5, 20.0, 4.0, 0.0]
+    pose = np.eye(4)
+    pose[2, 3] = 1.73
+
+    def wall_hits(boxes: list[list[float]], mats: list[Material]) -> int:
+        scene = Scene(boxes=np.array(boxes), box_refl=np.zeros(len(boxes)),
+                      box_mat=np.array([int(m) for m in mats]))
+        sw = cast(s, pose, scene, np.random.default_rng(0))
+        p = sw.points
+        el = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
+        az = np.arctan2(p[:, 1], p[:, 0])
+        win = (np.abs(az) < 0.1) & (np.abs(el) < 0.04)      # behind the glass box's sides
+        return int((win & (sw.hit == len(boxes) - 1)).sum())
+
+    free = wall_hits([wall], [Material.CONCRETE])
+    through = wall_hits([glass, wall], [Material.GLASS, Material.CONCRETE])
+    assert free > 500
+    assert through / free == pytest.approx(0.36, abs=0.06), (through, free)
+
+
+def test_car_has_underbody_and_door_panels() -> None:
+    # Far cars' lowest rows and their belt line return in real sweeps: a car's parts include a
+    # dark under-body between the axles and painted door panels above the bonnet.
+    from v2x_ahd_ros.sim.vehicles import PART_NAMES, vehicle_primitives
+
+    box = np.array([[10.0, 0.0, 0.75, 4.4, 1.8, 1.5, 0.0]])
+    parts = vehicle_primitives(box, ["car"], np.random.default_rng(3))
+    body = parts.part == PART_NAMES.index("body")
+    z0 = parts.boxes[:, 2] - parts.boxes[:, 5] / 2 - (box[0, 2] - box[0, 5] / 2)
+    under = body & (parts.mat == int(Material.TYRE))
+    assert under.sum() == 1 and z0[under][0] == pytest.approx(0.08, abs=1e-6)
+    paint = body & (parts.mat == int(Material.CAR_PAINT))
+    assert paint.sum() == 3                                   # lower body + two door panels
+    top = parts.boxes[paint, 2] + parts.boxes[paint, 5] / 2
+    assert np.ptp(top) == pytest.approx(0.08 * 1.5, abs=1e-6)  # panels rise 0.08 H above it

@@ -240,8 +240,10 @@ def _box_local(o: np.ndarray, d: np.ndarray, b: np.ndarray
 
 
 def _hit_boxes(o: np.ndarray, dirs: np.ndarray, ray: np.ndarray, prim: np.ndarray,
-               boxes: np.ndarray) -> np.ndarray:
-    """Slab test in each box's frame; entry distance per pair (inf = miss)."""
+               boxes: np.ndarray, exit_: bool = False
+               ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Slab test in each box's frame; entry distance per pair (inf = miss); with ``exit_``
+    also the exit distance."""
     los, lds, hs = _box_local(o, dirs[ray], boxes[prim])
     with np.errstate(divide="ignore", invalid="ignore"):
         tmin = np.full(len(ray), -np.inf)
@@ -253,6 +255,8 @@ def _hit_boxes(o: np.ndarray, dirs: np.ndarray, ray: np.ndarray, prim: np.ndarra
             tmin = np.maximum(tmin, np.minimum(t1, t2))
             tmax = np.minimum(tmax, np.maximum(t1, t2))
         ok = (tmax >= tmin) & (tmin > 1e-6)
+    if exit_:
+        return np.where(ok, tmin, np.inf), np.where(ok, tmax, np.inf)
     return np.where(ok, tmin, np.inf)
 
 
@@ -427,7 +431,22 @@ def cast(sensor: SensorModel, T_map_sensor: np.ndarray, scene: Scene, rng: np.ra
             keep = ~np.isin(p, exclude_boxes)
             r, p = r[keep], p[keep]
         rays.append(r)
-        ts.append(passes(_hit_boxes(org(r), dirs, r, p, bx), p))
+        gl = mats[p] == int(Material.GLASS)
+        if gl.any():
+            # A glazed cabin is crossed through two panes: a ray that passes the first may
+            # still return from (or drop at) the far one when it leaves through a side (a
+            # window, not the box's floor on the body or its top under the roof).
+            t_in, t_out = _hit_boxes(org(r), dirs, r, p, bx, exit_=True)
+            t = passes(t_in, p)
+            far = np.flatnonzero(gl & ~np.isfinite(t) & np.isfinite(t_in))
+            oz = o[2] if ray_dz is None else o[2] + ray_dz[r[far]]
+            zx = oz + dirs[r[far], 2] * t_out[far] - bx[p[far], 2]
+            side = np.abs(zx) < bx[p[far], 5] / 2 - 0.01
+            stop = side & (rng.random(len(far)) >= _PASS[int(Material.GLASS)])
+            t[far[stop]] = t_out[far[stop]]
+            ts.append(t)
+        else:
+            ts.append(passes(_hit_boxes(org(r), dirs, r, p, bx), p))
         gids.append(p)
     if nc:
         cy = scene.cylinders

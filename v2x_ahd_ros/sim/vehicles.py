@@ -179,6 +179,14 @@ def _car(b: _Builder, L: float, W: float, H: float, rng: np.random.Generator, pa
               Wb - 0.12, H - 0.06, H, paint)
         b.add("interior", Material.CLOTHING, cx - cl / 2 + 0.25, cx + cl / 2 - 0.3, -Wb + 0.25,
               Wb - 0.25, hb - 0.05, hb + 0.32, _SEATS)
+        # Door panels rise above the bonnet to the belt line (the side windows start higher
+        # than the bonnet: real side views return paint up to ~0.65 H).
+        belt = 0.08 * H      # no extra draw: the scene streams stay as they were
+        b.mirror_y("body", Material.CAR_PAINT, cx - cl / 2, cx + cl / 2, Wb - 0.03, 0.06, hb,
+                   hb + belt, paint)
+    # Under the sills: floor pan, exhaust, tank and suspension (dark, dirty) fill most of the gap
+    # between the axles, so rays below the body do not all reach the far side.
+    b.add("body", Material.TYRE, -L / 2 + ro, L / 2 - fo, -Wb + 0.15, Wb - 0.15, 0.08, gc)
     # Lamp clusters (head / tail lamps with their reflex reflectors) are 0.4-0.6 m wide and
     # 0.15-0.25 m tall on today's cars: the bright returns of a car's ends.
     _ends(b, L, W, gc + 0.3, hb - 0.25, hb - 0.1, float(rng.uniform(0.4, 0.6)),
