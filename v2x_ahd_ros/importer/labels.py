@@ -26,13 +26,16 @@ import numpy as np
 
 from v2x_ahd_ros.geometry import wrap_angle
 
-__all__ = ["DEFAULT_CLASS_MAP", "KittiCalib", "LabelError", "LabelSet", "map_classes",
-           "read_kitti_calib", "read_kitti_labels", "read_sustech_labels"]
+__all__ = ["DEFAULT_CLASS_MAP", "RAW_CLASSES", "KittiCalib", "LabelError", "LabelSet",
+           "kitti_camera_to_lidar", "map_classes", "read_kitti_calib", "read_kitti_labels",
+           "read_sustech_labels"]
 
 #: Annotation class (case-insensitive) -> this project's class; unlisted classes are dropped.
 DEFAULT_CLASS_MAP: dict[str, str] = {"car": "car", "van": "van", "truck": "truck", "bus": "bus",
                                      "vehicle": "car", "suv": "car", "pickup": "car",
                                      "bigcar": "truck", "trailer": "truck", "tram": "bus"}
+#: ``class_map=RAW_CLASSES`` keeps every class under its annotation name (dataset tools, realism).
+RAW_CLASSES = "raw"
 
 
 class LabelError(ValueError):
@@ -41,12 +44,16 @@ class LabelError(ValueError):
 
 @dataclass
 class LabelSet:
-    """Boxes (K, 7) in one frame, their class (mapped), object id (-1 if none) and source name."""
+    """Boxes (K, 7) in one frame, their class (mapped), object id (-1 if none) and source name.
+
+    ``attrs``: per-box extras of a format (KITTI: ``truncated`` float, ``occluded`` int), (K,).
+    """
 
     boxes: np.ndarray
     classes: list[str]
     ids: list[str]
     raw_classes: list[str] = field(default_factory=list)
+    attrs: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.classes)
@@ -90,16 +97,43 @@ def read_kitti_calib(path: Path) -> KittiCalib:
     return KittiCalib(R0 @ Tr)
 
 
-def map_classes(raw: list[str], class_map: dict[str, str] | None) -> tuple[np.ndarray, list[str]]:
-    """Keep mask and mapped names (case-insensitive lookup) for annotation classes."""
+def map_classes(raw: list[str], class_map: dict[str, str] | str | None
+                ) -> tuple[np.ndarray, list[str]]:
+    """Keep mask and mapped names (case-insensitive lookup) for annotation classes.
+
+    ``class_map``: a table, None (:data:`DEFAULT_CLASS_MAP`) or :data:`RAW_CLASSES` (keep all).
+    """
+    if isinstance(class_map, str):
+        if class_map != RAW_CLASSES:
+            raise ValueError(f"class_map must be a dict, None or {RAW_CLASSES!r}, "
+                             f"got {class_map!r}")
+        return np.ones(len(raw), dtype=bool), list(raw)
     table = {k.lower(): v for k, v in (class_map or DEFAULT_CLASS_MAP).items()}
     mapped = [table.get(c.lower(), "") for c in raw]
     keep = np.array([bool(m) for m in mapped], dtype=bool)
     return keep, [m for m in mapped if m]
 
 
+def kitti_camera_to_lidar(hwl: np.ndarray, xyz_bottom: np.ndarray, ry: np.ndarray,
+                          calib: KittiCalib) -> np.ndarray:
+    """Camera-frame KITTI boxes (K,3) h,w,l, (K,3) bottom centre, (K,) rotation_y -> (K, 7).
+
+    Centre and heading both go through inverse(R0_rect Tr_velo_to_cam), so the small rotation
+    between the two frames is honoured (no hard-coded ``-ry - pi/2``).
+    """
+    hwl = np.asarray(hwl, dtype=np.float64).reshape(-1, 3)
+    xyz = np.asarray(xyz_bottom, dtype=np.float64).reshape(-1, 3)
+    ry = np.asarray(ry, dtype=np.float64).reshape(-1)
+    T = calib.T_velo_cam
+    ctr = np.column_stack([xyz[:, 0], xyz[:, 1] - hwl[:, 0] / 2, xyz[:, 2]])  # y down: centre up
+    ctr = ctr @ T[:3, :3].T + T[:3, 3]
+    head = np.column_stack([np.cos(ry), np.zeros_like(ry), -np.sin(ry)]) @ T[:3, :3].T
+    return np.column_stack([ctr, hwl[:, 2], hwl[:, 1], hwl[:, 0],
+                            np.arctan2(head[:, 1], head[:, 0])])
+
+
 def read_kitti_labels(path: Path, calib: KittiCalib | None, *, frame: str = "camera",
-                      class_map: dict[str, str] | None = None) -> tuple[LabelSet, int]:
+                      class_map: dict[str, str] | str | None = None) -> tuple[LabelSet, int]:
     """A KITTI label file -> boxes in the LiDAR frame and the number of boxes dropped by class.
 
     ``frame``: ``camera`` (KITTI's own; needs ``calib``) or ``lidar`` (see the module docstring).
@@ -112,7 +146,7 @@ def read_kitti_labels(path: Path, calib: KittiCalib | None, *, frame: str = "cam
         lines = Path(path).read_text().splitlines()
     except OSError as e:
         raise LabelError(f"{path}: cannot read: {e}") from e
-    raw, rows = [], []
+    raw, rows, trunc, occ = [], [], [], []
     for i, ln in enumerate(lines, 1):
         parts = ln.split()
         if not parts:
@@ -124,35 +158,35 @@ def read_kitti_labels(path: Path, calib: KittiCalib | None, *, frame: str = "cam
                              "(16 with a score)")
         try:
             v = np.array(parts[8:15], dtype=np.float64)
+            tr_occ = float(parts[1]), int(float(parts[2]))
         except ValueError as e:
             raise LabelError(f"{path}:{i}: not a number ({e})") from e
         if not np.isfinite(v).all() or (v[:3] <= 0).any():
             raise LabelError(f"{path}:{i}: non-finite value or non-positive size")
         raw.append(parts[0])
         rows.append(v)
+        trunc.append(tr_occ[0])
+        occ.append(tr_occ[1])
     keep, classes = map_classes(raw, class_map)
     v = np.asarray(rows, dtype=np.float64).reshape(-1, 7)[keep]
     h, w, l, x, y, z, ry = v.T
-    boxes = np.zeros((len(v), 7))
-    boxes[:, 3], boxes[:, 4], boxes[:, 5] = l, w, h
     if frame == "camera":
         assert calib is not None
-        T = calib.T_velo_cam
-        ctr = np.column_stack([x, y - h / 2, z, np.ones(len(v))]) @ T.T
-        head = np.column_stack([np.cos(ry), np.zeros(len(v)), -np.sin(ry)]) @ T[:3, :3].T
-        boxes[:, :3] = ctr[:, :3]
-        boxes[:, 6] = np.arctan2(head[:, 1], head[:, 0])
+        boxes = kitti_camera_to_lidar(v[:, 0:3], v[:, 3:6], ry, calib)
     else:
-        boxes[:, 0], boxes[:, 1], boxes[:, 2] = x, y, z + h / 2
-        boxes[:, 6] = wrap_angle(ry)
-    return LabelSet(boxes, classes, ["-1"] * len(classes), [r for r, k in
-                                                            zip(raw, keep, strict=True) if k]), \
-        int((~keep).sum())
+        boxes = np.column_stack([x, y, z + h / 2, l, w, h, wrap_angle(ry)]).reshape(-1, 7)
+    attrs = {"truncated": np.asarray(trunc, dtype=np.float64)[keep],
+             "occluded": np.asarray(occ, dtype=np.int64)[keep]}
+    return LabelSet(boxes, classes, ["-1"] * len(classes),
+                    [r for r, k in zip(raw, keep, strict=True) if k], attrs), int((~keep).sum())
 
 
-def read_sustech_labels(path: Path, *, class_map: dict[str, str] | None = None
-                        ) -> tuple[LabelSet, int]:
-    """A SUSTechPOINTS label JSON -> boxes in its LiDAR frame and the number dropped by class."""
+def read_sustech_labels(path: Path, *, class_map: dict[str, str] | str | None = None,
+                        wrap_yaw: bool = True) -> tuple[LabelSet, int]:
+    """A SUSTechPOINTS label JSON -> boxes in its LiDAR frame and the number dropped by class.
+
+    ``wrap_yaw=False`` keeps ``rotation.z`` as written (the realism report's bit-exact input).
+    """
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -179,6 +213,7 @@ def read_sustech_labels(path: Path, *, class_map: dict[str, str] | None = None
         ids.append(str(o.get("obj_id", "-1")))
     keep, classes = map_classes(raw, class_map)
     boxes = np.asarray(rows, dtype=np.float64).reshape(-1, 7)[keep]
-    boxes[:, 6] = wrap_angle(boxes[:, 6])
+    if wrap_yaw:
+        boxes[:, 6] = wrap_angle(boxes[:, 6])
     return LabelSet(boxes, classes, [i for i, kk in zip(ids, keep, strict=True) if kk],
                     [r for r, kk in zip(raw, keep, strict=True) if kk]), int((~keep).sum())
