@@ -275,23 +275,24 @@ def matrix_to_transform_dict(T: np.ndarray) -> dict[str, dict[str, float]]:
             "rotation": dict(zip("xyzw", map(float, q), strict=True))}
 
 
-def set_pose(pose: Any, T: np.ndarray) -> Any:
-    """Fill a mutable Pose-like message (rclpy or rosbags) in place from a 4x4; returns it."""
+def _set_tq(vec: Any, quat: Any, T: np.ndarray) -> None:
+    """Write a 4x4's translation into ``vec.x/y/z`` and its rotation into ``quat.x/y/z/w``."""
     t, q = se3_to_tq(T)
     for n, v in zip("xyz", t, strict=True):
-        setattr(pose.position, n, float(v))
+        setattr(vec, n, float(v))
     for n, v in zip("xyzw", q, strict=True):
-        setattr(pose.orientation, n, float(v))
+        setattr(quat, n, float(v))
+
+
+def set_pose(pose: Any, T: np.ndarray) -> Any:
+    """Fill a mutable Pose-like message (rclpy or rosbags) in place from a 4x4; returns it."""
+    _set_tq(pose.position, pose.orientation, T)
     return pose
 
 
 def set_transform(tf: Any, T: np.ndarray) -> Any:
     """Fill a mutable Transform-like message in place from a 4x4; returns it."""
-    t, q = se3_to_tq(T)
-    for n, v in zip("xyz", t, strict=True):
-        setattr(tf.translation, n, float(v))
-    for n, v in zip("xyzw", q, strict=True):
-        setattr(tf.rotation, n, float(v))
+    _set_tq(tf.translation, tf.rotation, T)
     return tf
 
 
