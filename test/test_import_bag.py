@@ -253,21 +253,16 @@ labels: {{source: kitti, dir: {kitti / 'label_2'}, calib: {kitti / 'calib'},
     assert 8.0 < np.hypot(*b[0, :2]) < 9.0
 
 
-def test_imported_robot_bag_trains_one_step_and_evaluates(tmp_path: Path) -> None:
-    """import-bag -> one real training step (tiny config) -> v2x-ahd-eval on the imported bag."""
+def train_one_step_and_evaluate(tmp_path: Path, bag: Path) -> None:
+    """One real training step (tiny config) on an imported 3-frame bag, then v2x-ahd-eval on it.
+
+    Shared by the import-bag and import-dair end-to-end tests.
+    """
     from test_train import tiny_yaml
 
     from v2x_ahd_ros.eval.cli import main as eval_main
     from v2x_ahd_ros.train.cli import main as train_main
 
-    write_robot_bag(tmp_path / "robot", "mcap")
-    (tmp_path / "map.yaml").write_text(MAPPING)
-    bag = tmp_path / "imported"
-    r = subprocess.run([sys.executable, "-m", "v2x_ahd_ros.importer.user_bag", str(tmp_path /
-                        "robot"), "--mapping", str(tmp_path / "map.yaml"), "--out", str(bag)],
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    assert "3 frames, 6 sweeps" in r.stdout
     out = tmp_path / "run"
     assert train_main(["--config", str(tiny_yaml(tmp_path)), "--data", str(bag), "--out",
                        str(out), "--epochs", "1", "--max-iters", "1", "--no-progress",
@@ -282,6 +277,19 @@ def test_imported_robot_bag_trains_one_step_and_evaluates(tmp_path: Path) -> Non
                           "--protocol", protocol, "--out-json", str(js)]) == 0
         rep = json.loads(js.read_text())
         assert rep["counts"]["frames"] == 3 and rep["counts"]["gt"] == n_gt, rep["counts"]
+
+
+def test_imported_robot_bag_trains_one_step_and_evaluates(tmp_path: Path) -> None:
+    """import-bag -> one real training step (tiny config) -> v2x-ahd-eval on the imported bag."""
+    write_robot_bag(tmp_path / "robot", "mcap")
+    (tmp_path / "map.yaml").write_text(MAPPING)
+    bag = tmp_path / "imported"
+    r = subprocess.run([sys.executable, "-m", "v2x_ahd_ros.importer.user_bag", str(tmp_path /
+                        "robot"), "--mapping", str(tmp_path / "map.yaml"), "--out", str(bag)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "3 frames, 6 sweeps" in r.stdout
+    train_one_step_and_evaluate(tmp_path, bag)
 
 
 def test_cloud_in_base_link_and_an_agent_world_frame_placed_through_tf(tmp_path: Path) -> None:

@@ -168,10 +168,7 @@ def test_broken_files_skip_their_pair_with_a_named_warning(tmp_path: Path) -> No
 
 def test_imported_dair_trains_one_step_and_evaluates(tmp_path: Path) -> None:
     """import-dair (CLI) -> one real training step (tiny config) -> v2x-ahd-eval."""
-    from test_train import tiny_yaml
-
-    from v2x_ahd_ros.eval.cli import main as eval_main
-    from v2x_ahd_ros.train.cli import main as train_main
+    from test_import_bag import train_one_step_and_evaluate
 
     write_dair(tmp_path / "coop", n_frames=3)
     r = subprocess.run([sys.executable, "-m", "v2x_ahd_ros.importer.dair", str(tmp_path / "coop"),
@@ -180,17 +177,4 @@ def test_imported_dair_trains_one_step_and_evaluates(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     assert "segment 7: 3 frames, 6 sweeps" in r.stdout
     bag = tmp_path / "bags" / "dair_7"
-    out = tmp_path / "run"
-    assert train_main(["--config", str(tiny_yaml(tmp_path)), "--data", str(bag), "--out",
-                       str(out), "--epochs", "1", "--max-iters", "1", "--no-progress",
-                       "--device", "cpu", "--threads", "1"]) == 0
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["iterations"] == 1 and summary["skipped"]["unreadable_samples"] == 0
-    # Inside the tiny grid the only vehicle is the ego's own car: protocol opencood scores it,
-    # protocol v2 (the default) knows it is the ego and scores nothing.
-    for protocol, n_gt in (("opencood", 3), ("v2", 0)):
-        js = tmp_path / f"eval_{protocol}.json"
-        assert eval_main(["--checkpoint", str(out / "last.pt"), "--bags", str(bag),
-                          "--protocol", protocol, "--out-json", str(js)]) == 0
-        rep = json.loads(js.read_text())
-        assert rep["counts"]["frames"] == 3 and rep["counts"]["gt"] == n_gt, rep["counts"]
+    train_one_step_and_evaluate(tmp_path, bag)
