@@ -6,8 +6,9 @@ footprint is the rectangle l x w rotated by yaw; corners are ordered as the peer
 i.e. counter-clockwise.
 
 The intersection of two convex quadrilaterals is computed exactly (up to float64 rounding) by
-collecting its vertices (corners of each box inside the other + edge/edge crossings), ordering
-them by angle around their mean and applying the shoelace formula. Pairs whose axis-aligned
+clipping one by the four half-planes of the other (Sutherland-Hodgman, vectorized over pairs,
+with a small scale-relative tolerance so collinear and touching edges keep their vertices) and
+applying the shoelace formula. Pairs whose axis-aligned
 bounding boxes do not overlap are never clipped (their IoU is exactly 0).
 """
 
@@ -61,8 +62,53 @@ def _cross(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray) -> np
     return ax * by - ay * bx
 
 
+# Clipping tolerance, relative to the pair's coordinate scale: a vertex closer than this to a
+# clip line counts as on it, so collinear and touching edges neither drop nor invent vertices.
+_CLIP_RTOL = 1e-11
+# Slots kept per polygon between clip steps: a convex quad clipped by 4 half-planes has at most 8
+# vertices; the margin absorbs the (harmless, zero-area) duplicates that tolerance can produce.
+_CLIP_SLOTS = 12
+
+
+def _clip_half_plane(pts: np.ndarray, n: np.ndarray, e0: np.ndarray, e1: np.ndarray,
+                     eps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One Sutherland-Hodgman step: keep the part of each polygon left of the line e0 -> e1.
+
+    pts (P, K, 2) with the first n[p] slots valid, e0/e1 (P, 2), eps (P,) absolute tolerance.
+    Returns the clipped polygons compacted the same way (P, min(2K, _CLIP_SLOTS), 2) and counts.
+    """
+    p, k = pts.shape[:2]
+    ed = e1 - e0
+    rel = pts - e0[:, None, :]
+    # Signed distance times |edge| (no division: a zero-length edge gives 0, not NaN).
+    side = _cross(ed[:, None, 0], ed[:, None, 1], rel[..., 0], rel[..., 1])
+    tol = (eps * np.hypot(ed[:, 0], ed[:, 1]))[:, None]
+    slot = np.arange(k)[None, :]
+    valid = slot < n[:, None]
+    inside = side >= -tol
+    nxt = np.where(slot + 1 < n[:, None], slot + 1, 0)
+    pts_n = np.take_along_axis(pts, nxt[..., None], axis=1)
+    side_n = np.take_along_axis(side, nxt, axis=1)
+    inside_n = np.take_along_axis(inside, nxt, axis=1)
+    crossing = valid & (inside != inside_n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.clip(np.where(crossing, side / (side - side_n), 0.0), 0.0, 1.0)
+    xpt = pts + t[..., None] * (pts_n - pts)
+    # Output order per input slot: the vertex itself (if kept), then the crossing on its edge.
+    out = np.stack([pts, xpt], axis=2).reshape(p, 2 * k, 2)
+    emit = np.stack([valid & inside, crossing], axis=2).reshape(p, 2 * k)
+    order = np.argsort(~emit, axis=1, kind="stable")[:, : min(2 * k, _CLIP_SLOTS)]
+    return np.take_along_axis(out, order[..., None], axis=1), np.minimum(
+        emit.sum(axis=1), order.shape[1])
+
+
 def convex_quad_intersection_area(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
-    """Intersection areas of paired convex CCW quadrilaterals qa[i], qb[i], each (P, 4, 2)."""
+    """Intersection areas of paired convex CCW quadrilaterals qa[i], qb[i], each (P, 4, 2).
+
+    qa is clipped by the four half-planes of qb (Sutherland-Hodgman, all pairs at once) with a
+    tolerance relative to the pair's scale; unlike collecting corners and edge crossings, this
+    keeps every vertex when edges are collinear or touch (same-heading boxes side by side).
+    """
     qa = np.asarray(qa, dtype=np.float64)
     qb = np.asarray(qb, dtype=np.float64)
     p = qa.shape[0]
@@ -72,47 +118,20 @@ def convex_quad_intersection_area(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     origin = qa.mean(axis=1, keepdims=True)
     qa = qa - origin
     qb = qb - origin
-
-    def inside(points: np.ndarray, quad: np.ndarray) -> np.ndarray:
-        # points (P, 4, 2) against the 4 CCW edges of quad (P, 4, 2): inside = left of every edge.
-        e0 = quad[:, None, :, :]
-        ed = (np.roll(quad, -1, axis=1) - quad)[:, None, :, :]
-        rel = points[:, :, None, :] - e0
-        cr = _cross(ed[..., 0], ed[..., 1], rel[..., 0], rel[..., 1])
-        return np.all(cr >= 0.0, axis=-1)
-
-    a_in_b = inside(qa, qb)                                   # (P, 4)
-    b_in_a = inside(qb, qa)
-    # Edge/edge crossings: A edge i = p + t r, B edge j = q + u s, t and u in [0, 1].
-    pa = qa[:, :, None, :]
-    r = (np.roll(qa, -1, axis=1) - qa)[:, :, None, :]
-    q = qb[:, None, :, :]
-    sv = (np.roll(qb, -1, axis=1) - qb)[:, None, :, :]
-    denom = _cross(r[..., 0], r[..., 1], sv[..., 0], sv[..., 1])       # (P, 4, 4)
-    qp = q - pa
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = _cross(qp[..., 0], qp[..., 1], sv[..., 0], sv[..., 1]) / denom
-        u = _cross(qp[..., 0], qp[..., 1], r[..., 0], r[..., 1]) / denom
-    cross_ok = (denom != 0.0) & (t >= 0.0) & (t <= 1.0) & (u >= 0.0) & (u <= 1.0)
-    t = np.where(cross_ok, t, 0.0)
-    xpts = pa + t[..., None] * r                                       # (P, 4, 4, 2)
-
-    pts = np.concatenate([qa, qb, xpts.reshape(p, 16, 2)], axis=1)    # (P, 24, 2)
-    valid = np.concatenate([a_in_b, b_in_a, cross_ok.reshape(p, 16)], axis=1)
-    count = valid.sum(axis=1)
-    w = valid[..., None].astype(np.float64)
-    centre = (pts * w).sum(axis=1) / np.maximum(count, 1)[:, None]
-    rel = pts - centre[:, None, :]
-    ang = np.arctan2(rel[..., 1], rel[..., 0])
-    ang = np.where(valid, ang, np.inf)                    # invalid points sort last
-    order = np.argsort(ang, axis=1, kind="stable")
-    rel = np.take_along_axis(rel, order[..., None], axis=1)
-    valid_sorted = np.take_along_axis(valid, order, axis=1)
-    # Invalid slots repeat the first vertex: they add zero-area terms to the closed polygon.
-    rel = np.where(valid_sorted[..., None], rel, rel[:, :1, :])
-    nxt = np.roll(rel, -1, axis=1)
-    area = 0.5 * np.abs(_cross(rel[..., 0], rel[..., 1], nxt[..., 0], nxt[..., 1]).sum(axis=1))
-    return np.where(count >= 3, area, 0.0)
+    scale = np.maximum(np.abs(qa).max(axis=(1, 2)), np.abs(qb).max(axis=(1, 2)))
+    eps = _CLIP_RTOL * np.maximum(scale, 1e-300)
+    poly, count = qa, np.full(p, 4)
+    for k in range(4):
+        poly, count = _clip_half_plane(poly, count, qb[:, k], qb[:, (k + 1) % 4], eps)
+    slot = np.arange(poly.shape[1])[None, :]
+    # Unused slots repeat the first vertex: they add zero-area terms to the closed polygon.
+    poly = np.where((slot < count[:, None])[..., None], poly, poly[:, :1, :])
+    nxt = np.roll(poly, -1, axis=1)
+    area = 0.5 * np.abs(_cross(poly[..., 0], poly[..., 1], nxt[..., 0], nxt[..., 1]).sum(axis=1))
+    # A degenerate clipper (zero-length edges) clips nothing; the intersection is bounded by it.
+    qn = np.roll(qb, -1, axis=1)
+    area_b = 0.5 * np.abs(_cross(qb[..., 0], qb[..., 1], qn[..., 0], qn[..., 1]).sum(axis=1))
+    return np.where(count >= 3, np.minimum(area, area_b), 0.0)
 
 
 def candidate_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
