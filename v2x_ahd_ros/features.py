@@ -11,6 +11,14 @@ Encodings (``encoding`` field):
 * ``ENCODING_SPARSE_COO`` (1): payload = ``uint32 nnz`` + ``uint32 cell[nnz]`` (flat ``h * W + w``,
   strictly increasing) + ``values[nnz, C]`` (wire dtype); cells absent from the list are all-zero.
   Only pays off when most cells are exactly zero (e.g. features masked to occupied pillars).
+* ``ENCODING_SPARSE_MASK`` (2): payload = occupancy bitmask of the C*H*W values (``np.packbits``
+  little bit order, ceil(C*H*W / 8) bytes, pad bits zero) + the values whose bit is set (wire
+  dtype, C-order). Pays off when a good part of the values are zero, cell by cell or not (the
+  compact model's ReLU maps: ~40 % zeros, no all-zero cell).
+
+"Zero" means an all-zero bit pattern (-0.0 is a value), so every encoding decodes to the
+bit-identical tensor. :func:`encode_feature` picks the encoding by default (``encoding="auto"``):
+the smallest payload of the three, dense on ties.
 
 Decoding validates everything a receiver must not trust (shape, dtype, encoding, grid, model id,
 payload size, sparse indices, NaN/Inf) and raises :class:`FeatureError` whose ``reason`` is a short
@@ -37,6 +45,8 @@ __all__ = [
     "DTYPE_FLOAT32",
     "ENCODING_DENSE",
     "ENCODING_SPARSE_COO",
+    "ENCODING_AUTO",
+    "ENCODING_SPARSE_MASK",
     "DecodedFeature",
     "FeatureError",
     "FeatureSpec",
@@ -46,6 +56,8 @@ __all__ = [
     "fields_from_msg",
     "fill_feature_msg",
     "grid_dict",
+    "mask_payload_nbytes",
+    "sparse_payload_nbytes",
     "stamp_to_ns",
     "ns_to_stamp",
     "wire_roundtrip",
@@ -53,7 +65,9 @@ __all__ = [
 
 AGENT_VEHICLE, AGENT_INFRASTRUCTURE = 0, 1
 DTYPE_FLOAT16, DTYPE_FLOAT32 = 1, 2
-ENCODING_DENSE, ENCODING_SPARSE_COO = 0, 1
+ENCODING_DENSE, ENCODING_SPARSE_COO, ENCODING_SPARSE_MASK = 0, 1, 2
+_ENCODINGS = (ENCODING_DENSE, ENCODING_SPARSE_COO, ENCODING_SPARSE_MASK)
+ENCODING_AUTO = "auto"      # encode_feature only: the smaller of the two (never on the wire)
 _WIRE_DTYPES = {DTYPE_FLOAT16: np.dtype("<f2"), DTYPE_FLOAT32: np.dtype("<f4")}
 _DTYPE_NAMES = {"float16": DTYPE_FLOAT16, "float32": DTYPE_FLOAT32}
 GRID_KEYS = ("x_min", "y_min", "z_min", "x_max", "y_max", "z_max", "cell_x", "cell_y", "stride",
@@ -163,11 +177,12 @@ def _where(fields: dict[str, Any]) -> str:
 def encode_feature(tensor: np.ndarray, spec: FeatureSpec, *, agent_id: str, agent_type: int,
                    stamp_ns: int, frame_id: str, T_map_sensor: np.ndarray, sensor_height: float,
                    sequence: int, world_frame_id: str = "map",
-                   encoding: int = ENCODING_DENSE) -> dict[str, Any]:
+                   encoding: int | str = ENCODING_AUTO) -> dict[str, Any]:
     """(C, H, W) float array -> CooperativeFeature field values (see :func:`fill_feature_msg`).
 
-    Raises FeatureError when the tensor does not fit ``spec`` or is not finite after the cast
-    (float16 overflows beyond 65504).
+    ``encoding``: ENCODING_DENSE, ENCODING_SPARSE_COO or ENCODING_AUTO (sparse when its payload is
+    smaller). Raises FeatureError when the tensor does not fit ``spec`` or is not finite after the
+    cast (float16 overflows beyond 65504).
     """
     x = np.asarray(tensor)
     where = f"feature of agent '{agent_id}' stamp {stamp_ns} ns"
@@ -182,16 +197,32 @@ def encode_feature(tensor: np.ndarray, spec: FeatureSpec, *, agent_id: str, agen
     T = np.asarray(T_map_sensor, dtype=np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise FeatureError("pose", f"{where}: sensor pose must be a finite 4x4, got {T.shape}")
+    if isinstance(encoding, str) and encoding != ENCODING_AUTO:
+        raise FeatureError("encoding", f"{where}: unknown encoding {encoding!r} (valid: "
+                                       f"{list(_ENCODINGS)} or {ENCODING_AUTO!r})")
+    if encoding not in (*_ENCODINGS, ENCODING_AUTO):
+        raise FeatureError("encoding", f"{where}: unknown encoding {encoding}")
+    c, h, w = spec.shape
+    # Non-zero bit patterns (-0.0 included), so that every encoding decodes bit-identically.
+    nonzero = wire.view(np.uint16 if wd.itemsize == 2 else np.uint32) != 0
+    if encoding == ENCODING_AUTO:
+        n_cells = int(np.count_nonzero(nonzero.any(axis=0)))
+        sizes = {ENCODING_DENSE: spec.nbytes_dense,
+                 ENCODING_SPARSE_COO: sparse_payload_nbytes(n_cells, c, wd.itemsize),
+                 ENCODING_SPARSE_MASK: mask_payload_nbytes(int(np.count_nonzero(nonzero)),
+                                                           c * h * w, wd.itemsize)}
+        encoding = min(sizes, key=lambda e: (sizes[e], e))
     if encoding == ENCODING_DENSE:
         payload = wire.tobytes()
     elif encoding == ENCODING_SPARSE_COO:
-        c, h, w = spec.shape
-        cells = wire.reshape(c, h * w).T                 # (H*W, C)
-        idx = np.flatnonzero((cells != 0).any(axis=1)).astype("<u4")
+        idx = np.flatnonzero(nonzero.any(axis=0).reshape(-1)).astype("<u4")
+        vals = wire.reshape(c, h * w)[:, idx].T           # (nnz, C), gathered before transposing
         payload = (np.array([idx.size], "<u4").tobytes() + idx.tobytes()
-                   + np.ascontiguousarray(cells[idx]).tobytes())
+                   + np.ascontiguousarray(vals).tobytes())
     else:
-        raise FeatureError("encoding", f"{where}: unknown encoding {encoding}")
+        flat = nonzero.reshape(-1)
+        payload = (np.packbits(flat, bitorder="little").tobytes()
+                   + wire.reshape(-1)[flat].tobytes())
     return {
         "header": {"stamp_ns": int(stamp_ns), "frame_id": frame_id},
         "agent_id": agent_id, "agent_type": int(agent_type), "sensor_pose": T,
@@ -200,6 +231,16 @@ def encode_feature(tensor: np.ndarray, spec: FeatureSpec, *, agent_id: str, agen
         "encoding": int(encoding), "payload": payload, "sequence": int(sequence),
         "model_id": spec.model_id, "auth_scheme": "", "auth_tag": b"",
     }
+
+
+def sparse_payload_nbytes(nnz: int, channels: int, itemsize: int) -> int:
+    """Bytes of an ENCODING_SPARSE_COO payload with ``nnz`` occupied cells."""
+    return 4 + 4 * nnz + nnz * channels * itemsize
+
+
+def mask_payload_nbytes(nnz: int, size: int, itemsize: int) -> int:
+    """Bytes of an ENCODING_SPARSE_MASK payload with ``nnz`` non-zero of ``size`` values."""
+    return (size + 7) // 8 + nnz * itemsize
 
 
 def _payload_view(payload: Any) -> np.ndarray:
@@ -229,7 +270,7 @@ def decode_feature(fields: dict[str, Any], spec: FeatureSpec) -> DecodedFeature:
         raise FeatureError("dtype", f"{where}: dtype {names.get(dtype, dtype)} != expected "
                                     f"{names[spec.dtype]}")
     encoding = int(fields.get("encoding", -1))
-    if encoding not in (ENCODING_DENSE, ENCODING_SPARSE_COO):
+    if encoding not in _ENCODINGS:
         raise FeatureError("encoding", f"{where}: unknown encoding {encoding}")
     grid = fields.get("grid", {})
     for k in GRID_KEYS:
@@ -256,8 +297,10 @@ def decode_feature(fields: dict[str, Any], spec: FeatureSpec) -> DecodedFeature:
                                f"{where}: payload has {buf.size} bytes, expected "
                                f"{spec.nbytes_dense} for {shape} {wd}")
         tensor = buf.view(wd).astype(np.float32).reshape(shape)
-    else:
+    elif encoding == ENCODING_SPARSE_COO:
         tensor = _decode_sparse(buf, shape, wd, where)
+    else:
+        tensor = _decode_mask(buf, shape, wd, where)
     if not np.isfinite(tensor).all():
         bad = int((~np.isfinite(tensor)).sum())
         raise FeatureError("nonfinite", f"{where}: {bad} of {tensor.size} values are NaN/Inf")
@@ -276,7 +319,7 @@ def _decode_sparse(buf: np.ndarray, shape: tuple[int, int, int], wd: np.dtype,
     if buf.size < 4:
         raise FeatureError("truncated", f"{where}: sparse payload of {buf.size} bytes has no count")
     nnz = int(buf[:4].view("<u4")[0])
-    need = 4 + 4 * nnz + nnz * c * wd.itemsize
+    need = sparse_payload_nbytes(nnz, c, wd.itemsize)
     if nnz > h * w or buf.size != need:
         raise FeatureError("truncated" if buf.size < need else "payload_size",
                            f"{where}: sparse payload has {buf.size} bytes, expected {need} for "
@@ -289,6 +332,29 @@ def _decode_sparse(buf: np.ndarray, shape: tuple[int, int, int], wd: np.dtype,
     dense = np.zeros((h * w, c), np.float32)
     dense[idx] = vals
     return np.ascontiguousarray(dense.T).reshape(shape)
+
+
+def _decode_mask(buf: np.ndarray, shape: tuple[int, int, int], wd: np.dtype,
+                 where: str) -> np.ndarray:
+    size = int(np.prod(shape))
+    nmask = (size + 7) // 8
+    if buf.size < nmask:
+        raise FeatureError("truncated", f"{where}: masked payload of {buf.size} bytes is shorter "
+                                        f"than its {nmask}-byte mask")
+    bits = np.unpackbits(buf[:nmask], bitorder="little")
+    if bits[size:].any():
+        raise FeatureError("sparse_index", f"{where}: masked payload sets pad bits past "
+                                           f"{size} values")
+    flat = bits[:size].astype(bool)
+    nnz = int(np.count_nonzero(flat))
+    need = mask_payload_nbytes(nnz, size, wd.itemsize)
+    if buf.size != need:
+        raise FeatureError("truncated" if buf.size < need else "payload_size",
+                           f"{where}: masked payload has {buf.size} bytes, expected {need} for "
+                           f"{nnz} non-zero values")
+    out = np.zeros(size, np.float32)
+    out[flat] = buf[nmask:].view(wd).astype(np.float32)
+    return out.reshape(shape)
 
 
 def fill_feature_msg(msg: Any, fields: dict[str, Any]) -> Any:
