@@ -203,7 +203,9 @@ def test_intermediate_pipeline_equals_offline(tmp_path, ck):
         rig.probe.spin_until(lambda: len(rig.agents_fused) >= 2 and len(rig.markers) >= 2
                              and len(rig.bytes) >= 2, 10, "fusion side topics")
         assert [m.data for m in rig.agents_fused[-2:]] == [3, 3]
-        assert all(b.data > 3 * 4 * 16 * 32 * 2 for b in rig.bytes)   # 3 fp16 maps + headers
+        # 3 fp16 maps (dense, or the smaller value-bitmask encoding: at least the masks) + headers
+        dense = 4 * 16 * 32 * 2
+        assert all(3 * dense // 16 < b.data < 3 * (dense + 1000) for b in rig.bytes)
         assert all(0 < m.data < 60_000 for m in rig.latency)
         mk = rig.markers[-1].markers
         assert mk[0].action == 3 and len(mk) == 2 + len(rig.dets[-1].detections)

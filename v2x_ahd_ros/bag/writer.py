@@ -4,12 +4,20 @@ Uses rosbags' Writer with ``CompressionMode.STORAGE``: MCAP chunks (~1 MiB uncom
 compressed inside the .mcap file, which ``ros2 bag``, rosbags' AnyReader and the ``mcap`` library
 all read natively (unlike FILE mode, which compresses the whole file). Messages stream to disk
 chunk by chunk; nothing of the bag is kept in memory.
+
+Crash safety: :meth:`ScenarioWriter.flush` closes the pending chunk and pushes it to the OS, so a
+process killed later (SIGKILL, power loss with ``fsync=True``) loses at most what came after it;
+``v2x-ahd-bag-repair`` (bag/repair.py) rebuilds summary, footer and metadata.yaml of such a file.
+``flush_period_s`` makes every write flush once that much time has passed since the last flush
+(the recorder also flushes from a timer when nothing arrives).
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import shutil
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
@@ -56,10 +64,14 @@ class ScenarioWriter:
 
     def __init__(self, path: str | Path, agents: Sequence[AgentInfo], typestore: Any = None,
                  *, compress: bool = True, write_tf: bool = True,
-                 quantize_m: float | None = None) -> None:
+                 quantize_m: float | None = None, layout_channels: bool = True,
+                 flush_period_s: float | None = None, fsync: bool = False) -> None:
         """``quantize_m``: optional lossy rounding of x, y, z to a power-of-two step <= this
         (e.g. 0.004 -> 2**-8 m, error <= 2 mm): zeroed low mantissa bits make the zstd chunks
-        about a third smaller for real LiDAR clouds. None (default) stores points exactly."""
+        about a third smaller for real LiDAR clouds. None (default) stores points exactly.
+        ``layout_channels=False``: no channel is created up front (a recorder's bag holds only
+        the topics it wrote). ``flush_period_s``: see the module docstring; ``fsync``: flushes
+        also wait for the disk."""
         self.path = Path(path)
         self.quant_step: float | None = None
         if quantize_m is not None:
@@ -72,6 +84,13 @@ class ScenarioWriter:
         self.typestore = typestore if typestore is not None else get_typestore()
         self.compress = compress
         self.write_tf = write_tf
+        self.layout_channels = layout_channels
+        if flush_period_s is not None and not flush_period_s > 0:
+            raise ValueError(f"flush_period_s must be positive, got {flush_period_s}")
+        self.flush_period_s = flush_period_s
+        self.fsync = fsync
+        self.flushes = 0
+        self._last_flush = time.monotonic()
         self._writer: Any = None
         self._conns: dict[str, Any] = {}
         self._agents_pending = False
@@ -89,6 +108,9 @@ class ScenarioWriter:
             w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         w.open()
         self._writer = w
+        if not self.layout_channels:
+            self._last_flush = time.monotonic()
+            return self
         try:
             self._conn(AGENTS_TOPIC, AGENTS_TYPE)
             for a in self.agents.values():
@@ -108,6 +130,30 @@ class ScenarioWriter:
             raise
         return self
 
+    def flush(self) -> None:
+        """Close the pending MCAP chunk (if it holds anything) and hand the file to the OS.
+
+        Uses rosbags' MCAP storage (``storage.close_chunk`` / ``storage.bio``, rosbags 0.11 as
+        pinned); everything written before a flush survives a kill of this process.
+        """
+        if self._writer is None:
+            return
+        st = getattr(self._writer, "storage", None)
+        if st is None or not hasattr(st, "close_chunk") or not hasattr(st, "bio"):
+            raise BagWriteError(f"{self.path}: this rosbags version's storage cannot flush chunks")
+        if st.chunk.bio.tell():
+            st.close_chunk()
+        st.bio.flush()
+        if self.fsync:
+            os.fsync(st.bio.fileno())
+        self.flushes += 1
+        self._last_flush = time.monotonic()
+
+    def flush_due(self) -> bool:
+        """True when ``flush_period_s`` has passed since the last flush."""
+        return (self.flush_period_s is not None
+                and time.monotonic() - self._last_flush >= self.flush_period_s)
+
     def close(self) -> None:
         if self._writer is not None:
             if self._agents_pending:  # never leave a bag without its agent list
@@ -124,7 +170,7 @@ class ScenarioWriter:
 
     # -- helpers ------------------------------------------------------------------------------
     def _conn(self, topic: str, msgtype: str, msgdef: str | None = None,
-              rihs01: str | None = None) -> Any:
+              rihs01: str | None = None, offered_qos: Sequence[Any] = ()) -> Any:
         c = self._conns.get(topic)
         if c is None:
             if self._writer is None:
@@ -136,7 +182,8 @@ class ScenarioWriter:
             if msgdef is not None:
                 # rosbags needs some hash; all zeros marks "unknown" for a foreign type.
                 kw = {"msgdef": msgdef, "rihs01": rihs01 or "RIHS01_" + "0" * 64}
-            c = self._writer.add_connection(topic, msgtype, **kw)
+            c = self._writer.add_connection(topic, msgtype,
+                                            offered_qos_profiles=list(offered_qos), **kw)
             self._conns[topic] = c
         elif c.msgtype != msgtype:
             raise BagWriteError(f"{self.path}: topic {topic} has type {c.msgtype}, not {msgtype}")
@@ -154,6 +201,8 @@ class ScenarioWriter:
         data = self.typestore.serialize_cdr(msg, msgtype)
         self._writer.write(self._conn(topic, msgtype), int(stamp_ns), data)
         self.counts[topic] = self.counts.get(topic, 0) + 1
+        if self.flush_due():
+            self.flush()
 
     def _header(self, stamp_ns: int, frame_id: str) -> Any:
         t = self.typestore.types
@@ -251,11 +300,18 @@ class ScenarioWriter:
         self._put(topic, DETECTIONS_TYPE, stamp_ns, msg)
 
     def write_raw(self, topic: str, msgtype: str, stamp_ns: int, cdr_bytes: bytes | memoryview,
-                  msgdef: str | None = None, rihs01: str | None = None) -> None:
-        """Already serialized CDR (e.g. from an rclpy raw subscription) at log time ``stamp_ns``."""
+                  msgdef: str | None = None, rihs01: str | None = None,
+                  offered_qos: Sequence[Any] = ()) -> None:
+        """Already serialized CDR (e.g. from an rclpy raw subscription) at log time ``stamp_ns``.
+
+        ``offered_qos``: rosbags ``Qos`` profiles of the topic's publishers, stored with the
+        channel (metadata.yaml ``offered_qos_profiles``) when this write creates it.
+        """
         self._require_open(topic)
         if self._agents_pending and topic != AGENTS_TOPIC:
             self.write_agents(stamp_ns)
-        self._writer.write(self._conn(topic, msgtype, msgdef, rihs01), int(stamp_ns),
-                           bytes(cdr_bytes))
+        self._writer.write(self._conn(topic, msgtype, msgdef, rihs01, offered_qos),
+                           int(stamp_ns), bytes(cdr_bytes))
         self.counts[topic] = self.counts.get(topic, 0) + 1
+        if self.flush_due():
+            self.flush()

@@ -8,6 +8,12 @@ transient-local only if every publisher is (so a latched ``/agents`` is still re
 
 Ctrl-C / SIGTERM: stop discovering, take every message already delivered (drain), close the
 bag (metadata.yaml written, mcap summary flushed), print the counts.
+
+Crash safety: the pending MCAP chunk is closed and handed to the OS at least every
+``--flush-period`` seconds (0.5 by default), on a message or from a timer when none comes, so a
+recorder killed with SIGKILL loses at most that much; ``v2x-ahd-bag-repair BAG`` then rebuilds
+the summary, footer and metadata.yaml. Only topics that were recorded become channels, each with
+the QoS profiles its publishers offered (rosbag2's ``offered_qos_profiles``).
 """
 
 from __future__ import annotations
@@ -27,7 +33,8 @@ from typing import Any
 
 from v2x_ahd_ros.tools import configure_ros_environment
 
-__all__ = ["DEFAULT_EXCLUDE", "Recorder", "ensure_msgtype", "main", "qos_matching_publishers"]
+__all__ = ["DEFAULT_EXCLUDE", "Recorder", "ensure_msgtype", "main", "offered_qos",
+           "qos_matching_publishers"]
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +100,41 @@ def qos_matching_publishers(node: Any, topic: str, depth: int = 1000) -> Any:
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
 
 
+def _rosbags_qos(profile: Any) -> Any:
+    """An rclpy QoSProfile -> rosbags ``Qos`` (the enums share rmw's numeric values)."""
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+
+    def t(d: Any) -> Any:
+        ns = int(d.nanoseconds)
+        return QosTime(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+
+    def enum(cls: Any, value: Any) -> Any:
+        try:
+            return cls(int(value))
+        except ValueError:
+            return cls.UNKNOWN
+
+    return Qos(history=enum(QosHistory, profile.history), depth=int(profile.depth),
+               reliability=enum(QosReliability, profile.reliability),
+               durability=enum(QosDurability, profile.durability),
+               deadline=t(profile.deadline), lifespan=t(profile.lifespan),
+               liveliness=enum(QosLiveliness, profile.liveliness),
+               liveliness_lease_duration=t(profile.liveliness_lease_duration),
+               avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions))
+
+
+def offered_qos(node: Any, topic: str) -> list[Any]:
+    """rosbags ``Qos`` of every current publisher of ``topic`` (what rosbag2 stores)."""
+    return [_rosbags_qos(i.qos_profile) for i in node.get_publishers_info_by_topic(topic)]
+
+
 class Recorder:
     """Records raw messages of ``topics`` (None = all but DEFAULT_EXCLUDE) seen by ``node``.
 
@@ -104,7 +146,8 @@ class Recorder:
     def __init__(self, node: Any, out: str | Path, topics: Iterable[str] | None = None, *,
                  exclude: Iterable[str] = DEFAULT_EXCLUDE, typestore: Any = None,
                  on_message: Callable[[str, bytes, dict], None] | None = None,
-                 discovery_period: float = 0.1, verbose: bool = False) -> None:
+                 discovery_period: float = 0.1, verbose: bool = False,
+                 flush_period_s: float = 0.5) -> None:
         from v2x_ahd_ros.bag.layout import get_typestore
         from v2x_ahd_ros.bag.writer import ScenarioWriter
 
@@ -118,12 +161,16 @@ class Recorder:
         self.counts: Counter = Counter()
         self.types: dict[str, str] = {}
         self._subs: dict[str, Any] = {}
+        self._qos: dict[str, list[Any]] = {}
         self._skipped: set[str] = set()
         self._lock = threading.Lock()
         self._closed = False
         # No agent list of its own: a recording only holds what it heard.
-        self.writer = ScenarioWriter(self.out, [], self.typestore, write_tf=False).open()
+        self.writer = ScenarioWriter(self.out, [], self.typestore, write_tf=False,
+                                     layout_channels=False, flush_period_s=flush_period_s).open()
         self._timer = node.create_timer(discovery_period, self.discover)
+        # Quiet topics: a timer flushes too (a write flushes when one is due).
+        self._flush_timer = node.create_timer(min(flush_period_s, 0.25), self._flush_if_due)
         self.discover()
 
     def discover(self) -> None:
@@ -151,6 +198,7 @@ class Recorder:
                 self._skip(name, str(e))
                 continue
             self.types[name] = types[0]
+            self._qos[name] = offered_qos(self.node, name)
             self._subs[name] = self.node.create_subscription(
                 cls, name, partial(self._on_msg, name, types[0]), qos, raw=True)
             if self.verbose:
@@ -177,10 +225,16 @@ class Recorder:
         with self._lock:
             if self._closed:
                 return
-            self.writer.write_raw(topic, msgtype, int(info["received_timestamp"]), raw)
+            self.writer.write_raw(topic, msgtype, int(info["received_timestamp"]), raw,
+                                  offered_qos=self._qos.get(topic, ()))
             self.counts[topic] += 1
         if self.on_message is not None:
             self.on_message(topic, raw, info)
+
+    def _flush_if_due(self) -> None:
+        with self._lock:
+            if not self._closed and self.writer.flush_due():
+                self.writer.flush()
 
     def drain(self, executor: Any, quiet_s: float = 0.3, max_s: float = 5.0) -> None:
         """Take what DDS already delivered: spin until no message came for ``quiet_s``."""
@@ -201,6 +255,7 @@ class Recorder:
                 return
             self._closed = True
             self._timer.cancel()
+            self._flush_timer.cancel()
             for sub in self._subs.values():
                 self.node.destroy_subscription(sub)
             self.writer.close()
@@ -224,6 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S seconds")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: env)")
+    p.add_argument("--flush-period", type=float, default=0.5, metavar="S",
+                   help="close the pending chunk at least every S seconds (crash safety)")
     return p
 
 
@@ -248,7 +305,10 @@ def main(argv: list[str] | None = None) -> int:
     executor.add_node(node)
     recorder = None
     try:
-        recorder = Recorder(node, args.output, None if args.all else args.topics, verbose=True)
+        if not args.flush_period > 0:
+            parser.error(f"--flush-period must be positive, got {args.flush_period}")
+        recorder = Recorder(node, args.output, None if args.all else args.topics, verbose=True,
+                            flush_period_s=args.flush_period)
         print(f"recording to {args.output} (Ctrl-C to stop)", flush=True)
         t_end = None if args.duration is None else time.monotonic() + args.duration
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
