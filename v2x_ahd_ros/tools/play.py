@@ -10,6 +10,16 @@ fast as possible. ``/clock`` carries the bag time of the message being published
 QoS: point clouds use sensor-data QoS (best effort, keep last 5) unless ``--reliable``;
 ``/agents`` and ``/tf_static`` are transient-local (latched) so late joiners still get them;
 everything else is reliable, keep last 100.
+
+Long runs and fault injection:
+
+* ``--loop --restamp``: every loop after the first shifts header stamps (clouds, poses,
+  detections, /tf transforms) and /clock by whole bag lengths, so time keeps running forward
+  (a soak from a short bag); ``--loop`` alone makes the bag clock jump backwards at each loop.
+* ``--loss P --seed N``: drop each message of a best-effort topic with probability P (the
+  link's loss, reproducible); the drops are counted in the summary (``dropped``).
+* ``--wait-for-subscribers S``: before playing, wait until every played topic has a subscriber
+  (the first sweeps are otherwise lost to discovery).
 """
 
 from __future__ import annotations
@@ -115,9 +125,40 @@ class BagMessages:
                 yield conn.topic, conn.msgtype, t, bytes(raw)
 
 
+# Types whose CDR starts with std_msgs/Header (stamp at byte 4): restamped in place.
+HEADER_FIRST_TYPES = frozenset({
+    "sensor_msgs/msg/PointCloud2", "geometry_msgs/msg/PoseStamped",
+    "vision_msgs/msg/Detection3DArray", "v2x_ahd_msgs/msg/CooperativeFeature",
+    "v2x_ahd_msgs/msg/AgentList", "std_msgs/msg/Header"})
+TF_TYPE = "tf2_msgs/msg/TFMessage"
+
+
+def shift_header_stamp(raw: bytes, offset_ns: int) -> bytes:
+    """A serialized header-first message with its header stamp moved by ``offset_ns``."""
+    stamp = header_stamp_ns(raw) + int(offset_ns)
+    if stamp < 0:
+        raise ValueError(f"shifted stamp {stamp} ns is negative")
+    endian = "<" if raw[1] & 0x01 else ">"
+    out = bytearray(raw)
+    struct.pack_into(endian + "iI", out, 4, *divmod(stamp, 1_000_000_000))
+    return bytes(out)
+
+
+def _shift_tf(raw: bytes, offset_ns: int) -> bytes:
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    cls = message_class(TF_TYPE)
+    msg = deserialize_message(raw, cls)
+    for t in msg.transforms:
+        ns = t.header.stamp.sec * 1_000_000_000 + t.header.stamp.nanosec + int(offset_ns)
+        t.header.stamp.sec, t.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+    return serialize_message(msg)
+
+
 @dataclass
 class PlayStats:
     counts: Counter = field(default_factory=Counter)     # topic -> messages published
+    dropped: Counter = field(default_factory=Counter)    # topic -> messages dropped (--loss)
     frames: int = 0                                      # frame-topic messages (gate calls)
     loops: int = 0
     wall_s: float = 0.0
@@ -130,6 +171,8 @@ class PlayStats:
         lines.append(f"{'total':<{width}}  {sum(self.counts.values()):8d}"
                      f"   ({self.loops} loop(s), {self.wall_s:.2f} s"
                      f"{', interrupted' if self.interrupted else ''})")
+        if self.dropped:
+            lines += [f"dropped (--loss) {t}: {n}" for t, n in sorted(self.dropped.items())]
         return "\n".join(lines)
 
 
@@ -138,9 +181,18 @@ class Player:
 
     def __init__(self, node: Any, bag: str | Path | BagMessages, *, rate: float = 1.0,
                  topics: Iterable[str] | None = None, clock: bool = False,
-                 start_offset: float = 0.0, loop: bool = False, reliable: bool = False) -> None:
+                 start_offset: float = 0.0, loop: bool = False, reliable: bool = False,
+                 restamp: bool = False, loss: float = 0.0, seed: int = 0) -> None:
         if rate < 0:
             raise ValueError(f"rate {rate} must be >= 0 (0 = as fast as possible)")
+        if not 0.0 <= loss < 1.0:
+            raise ValueError(f"loss {loss} must be in [0, 1)")
+        import random
+
+        self.restamp = restamp
+        self.loss = float(loss)
+        self._rng = random.Random(seed)
+        self._offset_ns = 0
         if start_offset < 0:
             raise ValueError(f"start offset {start_offset} s must be >= 0")
         self.node = node
@@ -158,10 +210,15 @@ class Player:
         self.topics = sorted(self.bag.topics) if topics is None else topics
         self.stop_event = threading.Event()
         self.publishers: dict[str, Any] = {}
+        self._lossy: set[str] = set()
+        from rclpy.qos import ReliabilityPolicy
+
         for topic in self.topics:
             msgtype = self.bag.topics[topic]
-            self.publishers[topic] = node.create_publisher(
-                message_class(msgtype), topic, qos_for_topic(topic, msgtype, reliable=reliable))
+            qos = qos_for_topic(topic, msgtype, reliable=reliable)
+            self.publishers[topic] = node.create_publisher(message_class(msgtype), topic, qos)
+            if qos.reliability == ReliabilityPolicy.BEST_EFFORT:
+                self._lossy.add(topic)
         self._clock_pub = None
         if clock:
             from rclpy.qos import QoSProfile
@@ -218,7 +275,11 @@ class Player:
         """
         stats = PlayStats()
         t_begin = time.monotonic()
+        # One bag length plus one typical message gap, so a restamped loop continues the rhythm.
+        period = max(1, (self.bag.end_ns - self.bag.start_ns) // max(1, self.bag.message_count))
+        span = self.bag.end_ns - self.start_ns + period
         while not self.stop_event.is_set():
+            self._offset_ns = stats.loops * span if self.restamp else 0
             self._play_once(stats, frame_topic, after_frame, on_publish,
                             int(frame_window_s * 1e9))
             stats.loops += 1
@@ -239,7 +300,7 @@ class Player:
             for topic, _, _, raw in self.bag.iter(latched, stop_ns=self.start_ns):
                 last[topic] = raw
             for topic, raw in last.items():
-                self.publishers[topic].publish(raw)
+                self.publishers[topic].publish(self._stamped(topic, raw))
                 stats.counts[topic] += 1
         ref_wall = time.monotonic()
         ref_bag: int | None = None
@@ -260,8 +321,12 @@ class Player:
                 if delay > 0 and self.stop_event.wait(delay):
                     return
             if self._clock_pub is not None and t != group_t:
-                self._publish_clock(t)
+                self._publish_clock(t + self._offset_ns)
             group_t = t
+            if self.loss and topic in self._lossy and self._rng.random() < self.loss:
+                stats.dropped[topic] += 1
+                continue
+            raw = self._stamped(topic, raw)
             self.publishers[topic].publish(raw)
             stats.counts[topic] += 1
             if on_publish is not None:
@@ -271,6 +336,18 @@ class Player:
                 pending, pending_until = header_stamp_ns(raw), t + window_ns
         if pending is not None and not self.stop_event.is_set():
             after_frame(pending)
+
+
+    def _stamped(self, topic: str, raw: bytes) -> bytes:
+        """``raw`` with its stamps moved by the current loop offset (``restamp``)."""
+        if not self._offset_ns:
+            return raw
+        msgtype = self.bag.topics[topic]
+        if msgtype in HEADER_FIRST_TYPES:
+            return shift_header_stamp(raw, self._offset_ns)
+        if msgtype == TF_TYPE:
+            return _shift_tf(raw, self._offset_ns)
+        return raw
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -287,6 +364,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="publish point clouds RELIABLE instead of sensor-data best effort")
     p.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="S",
                    help="before playing, wait up to S s until every topic has a subscriber")
+    p.add_argument("--restamp", action="store_true",
+                   help="with --loop: shift stamps by the bag length each loop (time runs on)")
+    p.add_argument("--loss", type=float, default=0.0, metavar="P",
+                   help="drop each best-effort message with probability P (fault injection)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of --loss")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds of playing (with --loop)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: env)")
     return p
 
@@ -308,7 +392,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             player = Player(node, bag, rate=args.rate, topics=args.topics, clock=args.clock,
                             start_offset=args.start_offset, loop=args.loop,
-                            reliable=args.reliable)
+                            reliable=args.reliable, restamp=args.restamp, loss=args.loss,
+                            seed=args.seed)
         except (ValueError, RuntimeError) as e:
             print(f"v2x-ahd-play: {e}", file=sys.stderr)
             return 2
@@ -323,6 +408,10 @@ def main(argv: list[str] | None = None) -> int:
             if missing:
                 print(f"no subscriber after {args.wait_for_subscribers:g} s on: "
                       f"{', '.join(missing)}", flush=True)
+        if args.duration is not None:
+            timer = threading.Timer(args.duration, player.stop)
+            timer.daemon = True
+            timer.start()
         stats = player.play()
         if not stats.interrupted:
             player.wait_for_acks(1.0)   # let the last reliable samples leave before the node goes
