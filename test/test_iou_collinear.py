@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from v2x_ahd_ros.eval.iou import (
+from v2x_ahd_ros.model.iou import (
     box_geometry,
     convex_quad_intersection_area,
     geometry_iou,
     paired_iou,
 )
-from v2x_ahd_ros.eval.nms import nms_rotated
+from v2x_ahd_ros.model.nms import nms_rotated
 
 
 def _same_heading_pairs(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
