@@ -163,7 +163,7 @@ def run_soak(minutes: float, *, workdir: Path, bag: Path | None = None,
             seen = {st.hardware_id for arr in diags for st in arr.status}
             return set(procs) <= seen
         probe.spin_until(ready, 180, "all nodes ready", tuple(procs.values()))
-        topics = ["/agents", *(infos[a].points_topic for a in AGENTS),
+        topics = [*(infos[a].points_topic for a in AGENTS),
                   *(infos[a].pose_topic for a in AGENTS)]
         plog = open(workdir / "player.log", "w")  # noqa: SIM115 - closed below
         player = subprocess.Popen(

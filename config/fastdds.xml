@@ -23,6 +23,16 @@
     </transport_descriptor>
   </transport_descriptors>
 
+  <!-- Readers free sample buffers once taken (DYNAMIC_RESERVE) instead of keeping the largest
+       sample ever received (rmw_fastrtps' PREALLOCATED_WITH_REALLOC): one 80 MB cloud must not
+       stay resident. Applied when RMW_FASTRTPS_USE_QOS_FROM_XML=1 (ros_environment sets it). -->
+  <data_reader profile_name="v2x_ahd_reader" is_default_profile="true">
+    <historyMemoryPolicy>DYNAMIC</historyMemoryPolicy>
+  </data_reader>
+  <data_writer profile_name="v2x_ahd_writer" is_default_profile="true">
+    <historyMemoryPolicy>DYNAMIC</historyMemoryPolicy>
+  </data_writer>
+
   <participant profile_name="v2x_ahd_participant" is_default_profile="true">
     <rtps>
       <userTransports>

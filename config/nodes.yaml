@@ -24,10 +24,15 @@
     detections_topic: ""         # default /<agent>/detections_local (late)
     shared_points_topic: ""      # default /<agent>/shared_points (early)
     shared_pose_topic: ""        # default /<agent>/shared_pose (late, early)
-    qos_depth: 1                 # cloud subscription: sensor-data QoS, keep last N
+    qos_depth: 32                # cloud subscription: sensor-data QoS, keep last N (a flood of
+                                 # bad clouds must not push good sweeps out while one is encoded;
+                                 # the middleware may hold up to N samples of the largest size)
     pose_qos_depth: 50
     out_qos_depth: 5
     max_points: 200000           # larger clouds are subsampled deterministically to this many
+                                 # (from the raw buffer, before conversion)
+    max_cloud_bytes: 64000000    # clouds with more data bytes are refused unread (0: no limit)
+    max_queued_clouds: 2         # converted clouds waiting for the model; more: oldest dropped
     pose_tolerance_s: 0.02       # nearest pose within this of the cloud stamp is used
     pose_wait_s: 0.2             # a cloud waits this long for its pose, then: drop missing_pose
     future_tolerance_s: 0.5      # stamps further ahead of the node clock: drop (< 0 disables)
@@ -53,6 +58,7 @@
     detections_topic: ""         # default /<ego>/detections
     markers_topic: ""            # default /<ego>/markers
     marker_lifetime_s: 0.3
+    max_discovered_topics: 16    # subscriptions discovery may create (ego included); more: drop
     qos_depth: 10
     poll_period_s: 0.01
     diagnostics_period_s: 1.0

@@ -1,6 +1,9 @@
 """encoder_node: one per vehicle / roadside unit. Cloud + pose -> what the agent shares.
 
-Subscribes ``points_topic`` (PointCloud2, sensor-data QoS, keep last ``qos_depth``) and the pose
+Subscribes ``points_topic`` (PointCloud2, sensor-data QoS, keep last ``qos_depth``; raw bytes,
+read by :mod:`v2x_ahd_ros.runtime.cloud_intake`: malformed or oversized clouds (``max_cloud_bytes``)
+are refused before any conversion, big ones subsampled from the buffer; every cloud is counted as
+``received``, and samples the middleware reports lost as ``dds_lost`` drops) and the pose
 (``pose_source: pose`` -> PoseStamped on ``pose_topic``; ``tf`` -> TFMessage on ``tf_topic``,
 ``world_frame_id`` -> ``frame_id``). Publishes the payload of its cooperation strategy
 (``mode``; ``v2x_ahd_ros.strategy``: message type and topic suffix are the strategy's):
@@ -41,8 +44,10 @@ from v2x_ahd_ros.nodes import (
     stamp_ns,
 )
 from v2x_ahd_ros.pointcloud import PointCloudError, cloud_to_xyzi, xyzi_to_cloud_fields
+from v2x_ahd_ros.runtime.cloud_intake import CloudRejected, parse_cloud, subsample_raw
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
 from v2x_ahd_ros.runtime.encoder_core import EncoderCore, EncoderOutput, EncoderParams
+from v2x_ahd_ros.runtime.worker import CoreWorker
 from v2x_ahd_ros.strategy import get_strategy
 
 DEFAULTS = {
@@ -52,8 +57,10 @@ DEFAULTS = {
     "frame_id": "", "world_frame_id": "map",
     "feature_topic": "", "detections_topic": "", "shared_points_topic": "",
     "shared_pose_topic": "",
-    "qos_depth": 1, "pose_qos_depth": 50, "out_qos_depth": 5,
-    "max_points": 200000, "pose_tolerance_s": 0.02, "pose_wait_s": 0.2,
+    "qos_depth": 32, "pose_qos_depth": 50, "out_qos_depth": 5,
+    "max_points": 200000, "max_cloud_bytes": 64_000_000, "max_queued_clouds": 2,
+    "pose_tolerance_s": 0.02,
+    "pose_wait_s": 0.2,
     "future_tolerance_s": 0.5, "poll_period_s": 0.05, "diagnostics_period_s": 1.0,
     "warn_period_s": 2.0,
 }
@@ -107,8 +114,12 @@ class EncoderNode(Node):
 
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._points_topic = p["points_topic"] or f"/{agent}/lidar/points"
-        self.create_subscription(PointCloud2, self._points_topic, self._on_cloud,
-                                 sensor_qos(p["qos_depth"]))
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
+        self._last_seq: int | None = None
+        self._cloud_sub = self.create_subscription(
+            PointCloud2, self._points_topic, self._on_cloud, sensor_qos(p["qos_depth"]),
+            raw=True, event_callbacks=SubscriptionEventCallbacks(message_lost=self._on_lost))
         if p["pose_source"] == "pose":
             self.create_subscription(PoseStamped, p["pose_topic"] or f"/{agent}/pose",
                                      self._on_pose, reliable_qos(p["pose_qos_depth"]))
@@ -119,7 +130,11 @@ class EncoderNode(Node):
                                      reliable_qos(p["pose_qos_depth"]))
         else:
             raise ValueError(f"pose_source must be 'pose' or 'tf', got '{p['pose_source']}'")
-        self.create_timer(float(p["poll_period_s"]), self._on_poll)
+        # The core (model) runs on its own thread: callbacks only take, check and convert, so
+        # the subscriptions are served while a sweep is encoded (runtime/worker.py).
+        self.worker = CoreWorker(self._on_poll, self.diag.drop,
+                                 poll_period_s=float(p["poll_period_s"]),
+                                 max_clouds=int(p["max_queued_clouds"]), name=f"{agent} core")
         self.create_timer(float(p["diagnostics_period_s"]), self._on_diag)
         dev, mid = (runner.device, runner.model_id) if runner else ("none", "-")
         self.get_logger().info(f"encoder for '{agent}' ready: mode {params.mode}, device {dev}, "
@@ -127,16 +142,49 @@ class EncoderNode(Node):
 
     # -- callbacks -----------------------------------------------------------------------------
     @guarded
-    def _on_cloud(self, msg: PointCloud2) -> None:
-        stamp = stamp_ns(msg.header.stamp)
+    def _on_cloud(self, raw: bytes, info: dict[str, Any]) -> None:
+        self.diag.count("received")
+        self._count_gap(info.get("publication_sequence_number"))
+        agent, topic = self.params.agent_id, self._points_topic
         try:
-            pts, stats = cloud_to_xyzi(msg)
-        except PointCloudError as exc:
-            self.diag.drop("malformed_cloud", f"{self.params.agent_id}: cloud at stamp {stamp} "
-                                              f"ns on {self._points_topic}: {exc}")
+            cloud = parse_cloud(raw, max_bytes=int(self.p["max_cloud_bytes"]) or None)
+        except CloudRejected as exc:
+            self.diag.drop(exc.reason, f"{agent}: cloud of {len(raw)} bytes on {topic}: {exc}")
             return
-        self._publish(self.core.on_cloud(pts, stamp, now_ns(self), msg.header.frame_id,
-                                         stats.nonfinite_dropped))
+        cloud = subsample_raw(cloud, self.params.max_points)
+        del raw
+        where = f"{agent}: cloud at stamp {cloud.stamp_ns} ns on {topic}"
+        if cloud.subsampled_from:
+            self.diag.note("subsampled", f"{where} has {cloud.subsampled_from} points > "
+                                         f"max_points {self.params.max_points}: subsampled "
+                                         "deterministically before conversion")
+        try:
+            pts, stats = cloud_to_xyzi(cloud)
+        except PointCloudError as exc:
+            self.diag.drop("malformed_cloud", f"{where}: {exc}")
+            return
+        t, stamp, frame = now_ns(self), cloud.stamp_ns, cloud.frame_id
+        self.worker.submit(lambda: self._publish(self.core.on_cloud(
+            pts, stamp, t, frame, stats.nonfinite_dropped)), cloud=True, what=where)
+
+    def _count_gap(self, seq: int | None) -> None:
+        # With one publisher, a jump in its sequence numbers is clouds lost on the way (history
+        # overwritten before we took them, which DDS does not report as lost).
+        if seq is None or self._cloud_sub.get_publisher_count() != 1:
+            self._last_seq = None
+            return
+        last, self._last_seq = self._last_seq, int(seq)
+        if last is not None and seq > last + 1:
+            self.diag.drops["dds_lost"] += int(seq - last - 1)
+            self.diag.log("dds_lost", f"dropped (dds_lost): {seq - last - 1} cloud(s) on "
+                                      f"{self._points_topic} never reached the node")
+
+    def _on_lost(self, info: Any) -> None:
+        # Samples the middleware dropped before we could take them (e.g. history overflow).
+        n = int(info.total_count_change)
+        self.diag.drops["dds_lost"] += n
+        self.diag.log("dds_lost", f"dropped (dds_lost): {n} cloud(s) on {self._points_topic} "
+                                  f"lost in the middleware")
 
     @guarded
     def _on_pose(self, msg: PoseStamped) -> None:
@@ -158,7 +206,9 @@ class EncoderNode(Node):
         except ValueError as exc:
             self.diag.drop("bad_pose", f"{self.params.agent_id}: pose at {stamp} ns: {exc}")
             return
-        self._publish(self.core.on_pose(stamp, T, now_ns(self)))
+        t = now_ns(self)
+        self.worker.submit(lambda: self._publish(self.core.on_pose(stamp, T, t)),
+                           what=f"pose at {stamp} ns")
 
     @guarded
     def _on_poll(self) -> None:
@@ -167,7 +217,14 @@ class EncoderNode(Node):
     @guarded
     def _on_diag(self) -> None:
         self.pub_diag.publish(diagnostic_array(self, self.diag, self.params.agent_id,
-                                               {"mode": self.params.mode}))
+                                               {"mode": self.params.mode,
+                                                "count/queued": str(
+                                                    self.core.pending_count
+                                                    + self.worker.queued_clouds)}))
+
+    def destroy_node(self) -> None:
+        self.worker.stop()
+        super().destroy_node()
 
     # -- outputs -------------------------------------------------------------------------------
     def _feature_class(self) -> type:

@@ -51,6 +51,7 @@ DEFAULTS = {
     "wait_s": 0.05, "max_age_s": 0.15, "comm_range": 70.0, "max_agents": 5,
     "future_tolerance_s": 0.5, "ego_sensor_height": 1.8,
     "detections_topic": "", "markers_topic": "", "marker_lifetime_s": 0.3,
+    "max_discovered_topics": 16,
     "qos_depth": 10, "poll_period_s": 0.01, "diagnostics_period_s": 1.0, "warn_period_s": 2.0,
 }
 _NAME = re.compile(r"^/([A-Za-z][A-Za-z0-9_]*)/([a-z_]+)$")
@@ -95,6 +96,7 @@ class FusionNode(Node):
 
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._subscribed: set[str] = set()
+        self._refused: set[str] = set()          # discovered beyond max_discovered_topics
         # One raw-message reader per payload kind (the strategy names the kind).
         self._payload_sub = {
             "feature": (self._feature_class, self._on_feature),
@@ -142,10 +144,21 @@ class FusionNode(Node):
         for name, _types in self.get_topic_names_and_types():
             m = _NAME.match(name)
             if m and m.group(2) == suffix and m.group(1) not in self._subscribed:
+                # A bounded number of subscriptions: topics invented by a flood of fake agents
+                # must not grow this node without limit (each refused topic counted once).
+                if len(self._subscribed) >= int(self.p["max_discovered_topics"]):
+                    if name not in self._refused:
+                        if len(self._refused) < 4096:        # the memo is bounded too
+                            self._refused.add(name)
+                        self.diag.drop("discovery_cap", f"not subscribing {name}: already "
+                                                        f"{len(self._subscribed)} agents "
+                                                        "(max_discovered_topics)")
+                    continue
                 self.get_logger().info(f"discovered agent '{m.group(1)}' ({name})")
                 self._subscribe(m.group(1))
 
     def _decode(self, raw: bytes, cls: type, agent: str, what: str) -> Any | None:
+        self.diag.count("received")         # every raw message, decodable or not
         try:
             return deserialize_message(raw, cls)
         except Exception as exc:  # noqa: BLE001 - rclpy raises several types for bad CDR

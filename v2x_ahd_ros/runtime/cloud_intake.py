@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from v2x_ahd_ros.pointcloud import PointCloudError, PointFieldSpec
+from v2x_ahd_ros.pointcloud import PointFieldSpec
 
 __all__ = ["CloudRejected", "RawCloud", "parse_cloud", "subsample_raw"]
 

@@ -149,6 +149,11 @@ class EncoderCore:
         self.poses.add(stamp_ns, np.asarray(T_map_sensor, np.float64))
         return self._drain(now_ns)
 
+    @property
+    def pending_count(self) -> int:
+        """Clouds waiting for their pose (the soak's ledger counts them as queued)."""
+        return len(self._pending)
+
     def on_cloud(self, points: np.ndarray, stamp_ns: int, now_ns: int,
                  frame_id: str | None = None, nonfinite_dropped: int = 0) -> list[EncoderOutput]:
         """A converted sweep ((N, 4) float32, sensor frame). Returns 0..n outputs."""

@@ -51,6 +51,9 @@ def ros_environment(base: Mapping[str, str] | None = None, *, domain_id: int | N
     if profile is not None:
         env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(profile))
         env.setdefault("FASTDDS_DEFAULT_PROFILES_FILE", str(profile))
+        # Let the profile's reader/writer memory policy apply (ROS QoS still override the
+        # rest): sample buffers are freed after use instead of keeping the largest one.
+        env.setdefault("RMW_FASTRTPS_USE_QOS_FROM_XML", "1")
     if domain_id is not None:
         if not 0 <= int(domain_id) <= 232:
             raise ValueError(f"ROS domain id {domain_id} must be in 0..232")
@@ -64,7 +67,8 @@ def configure_ros_environment(domain_id: int | None = None) -> None:
     """Apply :func:`ros_environment` to this process; call before ``rclpy.init``."""
     env = ros_environment(domain_id=domain_id)
     for key in ("RMW_IMPLEMENTATION", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID",
-                "FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE"):
+                "FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE",
+                "RMW_FASTRTPS_USE_QOS_FROM_XML"):
         if key in env and os.environ.get(key) != env[key]:
             os.environ[key] = env[key]
     if "FASTRTPS_DEFAULT_PROFILES_FILE" not in env:

@@ -1,0 +1,93 @@
+"""One worker thread that owns a node's core object (plain Python threading, no ROS).
+
+Why: with one executor thread, a cloud subscription is not served while the model runs, so a
+flood of bad messages fills the middleware's history and pushes good sweeps out unseen. The
+node's callbacks therefore only take, check and convert messages and :meth:`CoreWorker.submit`
+the core call; the worker runs those calls one at a time, in arrival order (a pose before the
+cloud that needs it, as before), plus ``poll`` every ``poll_period_s``. Only clouds are bounded
+(``max_clouds`` waiting): when full, the oldest waiting cloud is dropped and counted
+(``queue_overflow``), so the newest sweep is always the one kept. Everything else (poses) is
+bounded by ``max_items``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+__all__ = ["CoreWorker"]
+
+
+class CoreWorker:
+    """Serial executor of core calls on a daemon thread (see the module docstring)."""
+
+    def __init__(self, poll: Callable[[], None], drop: Callable[[str, str], None], *,
+                 poll_period_s: float = 0.05, max_clouds: int = 4, max_items: int = 1024,
+                 name: str = "core worker") -> None:
+        self._poll, self._drop = poll, drop
+        self._period = float(poll_period_s)
+        self._max_clouds, self._max_items = int(max_clouds), int(max_items)
+        self._q: deque[tuple[bool, str, Callable[[], None]]] = deque()
+        self._clouds = 0
+        self._cv = threading.Condition()
+        self._stop = False
+        self.busy = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    @property
+    def queued_clouds(self) -> int:
+        return self._clouds
+
+    def submit(self, fn: Callable[[], None], *, cloud: bool = False, what: str = "") -> None:
+        """Queue ``fn`` (a core call and its publishing); ``cloud`` items are bounded."""
+        with self._cv:
+            if cloud and self._clouds >= self._max_clouds:
+                for i, (is_cloud, old, _) in enumerate(self._q):
+                    if is_cloud:
+                        del self._q[i]
+                        self._clouds -= 1
+                        self._drop("queue_overflow", f"{old} dropped: {self._max_clouds} newer "
+                                                     "clouds wait for the model")
+                        break
+            elif len(self._q) >= self._max_items:
+                self._drop("queue_overflow", f"{what} dropped: {self._max_items} items queued")
+                return
+            self._q.append((cloud, what, fn))
+            self._clouds += int(cloud)
+            self._cv.notify()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        self._thread.join(timeout)
+
+    def _run(self) -> None:
+        next_poll = time.monotonic() + self._period
+        while True:
+            with self._cv:
+                while not self._q and not self._stop:
+                    left = next_poll - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cv.wait(left)
+                if self._stop:
+                    return
+                item = self._q.popleft() if self._q else None
+                if item is not None:
+                    self._clouds -= int(item[0])
+                self.busy = item is not None
+            try:
+                if item is not None:
+                    item[2]()
+                if time.monotonic() >= next_poll:
+                    next_poll = time.monotonic() + self._period
+                    self._poll()
+            except Exception as exc:  # noqa: BLE001 - the worker must survive any single input
+                self._drop("internal_error", f"{item[1] if item else 'poll'}: "
+                                             f"{type(exc).__name__}: {exc}")
+            finally:
+                self.busy = False
