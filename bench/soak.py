@@ -9,9 +9,10 @@ last /diagnostics of each node is read and the nodes are stopped with SIGINT. Pr
 * memory: RSS at warm-up end and at the end, and the least-squares slope (MB/min) after warm-up
   (``--warmup-s``; the first minute by default: allocator pools, caches, DDS history fill up);
 * crashes: nodes that exited on their own, or not with status 0 after SIGINT;
-* a ledger per agent: clouds played = clouds the encoder received + lost in transport;
-  received = features published + dropped (by reason) + still queued at the end; and for the
-  ego: sweeps processed = fused frames + ego drops. ``unaccounted`` must be 0.
+* a ledger per agent: clouds played = clouds the encoder received + ``dds_lost`` (counted by
+  the node from gaps in the publisher's sequence numbers); received = features published +
+  dropped (by reason, e.g. ``queue_overflow`` when the CPU cannot keep up, ``missing_pose``) +
+  still queued at the end; and the fusion node's frames and drops. ``unaccounted`` must be 0.
 
     PYTHONPATH=. .venv/bin/python bench/soak.py --minutes 10 > /tmp/soak10.txt   # ~11 min
     PYTHONPATH=. .venv/bin/python bench/soak.py --minutes 1 --warmup-s 20        # ~1.5 min
@@ -105,12 +106,13 @@ def ledger(played: dict[str, int], diag: dict[str, dict[str, str]]) -> dict[str,
         d = diag.get(a, {})
         received = _ival(d, "count/received")
         drops = {k[5:]: _ival(d, k) for k in d if k.startswith("drop/")}
+        lost = drops.pop("dds_lost", 0)         # never reached the node (counted by gaps)
         published = _ival(d, "count/published")
         queued = _ival(d, "count/queued")
-        row = {"played": n_played, "received": received,
-               "transport_lost": n_played - received, "published": published,
-               "dropped": sum(drops.values()), "queued": queued}
-        row["unaccounted"] = received - published - row["dropped"] - queued
+        row = {"played": n_played, "received": received, "dds_lost": lost,
+               "published": published, "dropped": sum(drops.values()), "queued": queued}
+        row["unaccounted"] = (n_played - received - lost) + (
+            received - published - row["dropped"] - queued)
         row.update({f"drop:{k}": v for k, v in drops.items()})
         out[a] = row
     f = diag.get(f"{EGO}/fusion", {})

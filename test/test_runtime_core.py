@@ -189,7 +189,9 @@ def test_live_core_equals_offline_model(runner, scene, feats):
     assert len(boxes) > 5
     np.testing.assert_allclose(o.boxes, boxes, atol=1e-4)
     np.testing.assert_allclose(o.scores, scores, atol=1e-4)
-    assert o.bytes_received == 3 * fus.spec.nbytes_dense
+    # payload bytes as received: the encoder picks the smallest encoding (at most dense)
+    assert o.bytes_received == sum(len(f["payload"]) for f in feats.values())
+    assert o.bytes_received <= 3 * fus.spec.nbytes_dense
     assert o.frame_id == "cav_0/lidar" and o.stamp_ns == T0 and not diag.drops
 
 

@@ -47,6 +47,12 @@ class EncoderParams:
     # Clouds waiting for a pose, at most. The wait is measured on the node clock, which may not
     # advance (use_sim_time without /clock): the cap keeps memory bounded even then.
     max_pending: int = 16
+    # A stamp this far behind the last sweep is a clock jump (a bag looping, a restarted
+    # simulator), not a late sweep: the state is reset and processing resumes (< 0: never).
+    clock_jump_s: float = 1.0
+    # Poses implying a speed above this are counted as ``pose_jump`` (still used: a pose source
+    # may legitimately re-localize; fusion sees the new pose).
+    max_speed_mps: float = 70.0
 
     def __post_init__(self) -> None:
         get_strategy(self.mode)          # an unknown mode fails here, listing the valid ones
@@ -146,8 +152,37 @@ class EncoderCore:
             self.diag.drop("future_stamp", f"{self.p.agent_id}: pose stamp {stamp_ns} ns is "
                                            f"{(stamp_ns - now_ns) / 1e9:.3f} s in the future")
             return []
+        last = self.poses.latest_stamp
+        if last is not None and last - stamp_ns > self._jump_ns:
+            self._reset(f"pose stamp {stamp_ns} ns is {(last - stamp_ns) / 1e9:.1f} s behind "
+                        f"the last one")
+            last = None
+        if last is not None and 0 < stamp_ns - last <= NS:
+            prev = self.poses.match(last, 0)
+            d = float(np.linalg.norm(np.asarray(T_map_sensor)[:3, 3] - prev[:3, 3]))
+            if d > self.p.max_speed_mps * (stamp_ns - last) / NS:
+                self.diag.note("pose_jump", f"{self.p.agent_id}: pose moved {d:.1f} m in "
+                                            f"{(stamp_ns - last) / 1e6:.0f} ms (max "
+                                            f"{self.p.max_speed_mps:.0f} m/s) at {stamp_ns} ns")
         self.poses.add(stamp_ns, np.asarray(T_map_sensor, np.float64))
         return self._drain(now_ns)
+
+    @property
+    def _jump_ns(self) -> float:
+        return self.p.clock_jump_s * NS if self.p.clock_jump_s >= 0 else float("inf")
+
+    def _reset(self, why: str) -> None:
+        """Forget stamps, poses and waiting clouds after a backwards clock jump (counted)."""
+        self.diag.count("clock_jump_back")
+        self.diag.log("clock_jump_back", f"{self.p.agent_id}: clock jumped back ({why}): "
+                                         f"state reset, {len(self._pending)} waiting cloud(s) "
+                                         "dropped")
+        for stamp, _, _ in self._pending:
+            self.diag.drop("clock_jump_back", f"{self.p.agent_id}: cloud at {stamp} ns "
+                                              "dropped by the reset")
+        self._pending = []
+        self._last_stamp = None
+        self.poses = PoseBuffer(self.poses.size)
 
     @property
     def pending_count(self) -> int:
@@ -165,6 +200,9 @@ class EncoderCore:
             self.diag.drop("future_stamp", f"{where} is {(stamp_ns - now_ns) / 1e9:.3f} s ahead "
                                            "of the node clock")
             return []
+        if self._last_stamp is not None and self._last_stamp - stamp_ns > self._jump_ns:
+            self._reset(f"cloud stamp {stamp_ns} ns is "
+                        f"{(self._last_stamp - stamp_ns) / 1e9:.1f} s behind the last sweep")
         if self._last_stamp is not None and stamp_ns <= self._last_stamp:
             reason = "repeated_stamp" if stamp_ns == self._last_stamp else "out_of_order"
             self.diag.drop(reason, f"{where} is not newer than the last sweep "

@@ -58,6 +58,7 @@ class FusionParams:
     ego_sensor_height: float = 1.8      # early mode (the ego's cloud carries no height)
     frame_id: str = ""                  # default <ego>/lidar
     buffer_per_agent: int = 8           # unused contributions kept per agent (oldest dropped)
+    clock_jump_s: float = 1.0           # an ego stamp this far back is a clock jump: reset (<0 off)
 
     def __post_init__(self) -> None:
         get_strategy(self.mode)          # an unknown mode fails here, listing the valid ones
@@ -291,6 +292,19 @@ class FusionCore:
 
     def _add_ego(self, c: Contribution, now_ns: int) -> list[FusionOutput]:
         last = self._frames[-1].ego.stamp_ns if self._frames else self._last_ego_stamp
+        jump = self.p.clock_jump_s
+        if last is not None and jump >= 0 and last - c.stamp_ns > jump * NS:
+            # A looping bag or restarted simulator: start over instead of refusing every
+            # sweep until the clock catches up. Waiting frames and contributions are dropped.
+            self.diag.count("clock_jump_back")
+            self.diag.log("clock_jump_back", f"ego '{c.agent_id}' stamp {c.stamp_ns} ns is "
+                                             f"{(last - c.stamp_ns) / 1e9:.1f} s behind: state "
+                                             "reset")
+            n = len(self._frames) + sum(len(b) for b in self._buf.values())
+            if n:
+                self.diag.drops["clock_jump_back"] += n
+            self._frames, self._buf, self._used = [], {}, {}
+            self._last_ego_stamp = last = None
         if last is not None and c.stamp_ns <= last:
             reason = "duplicate_agent" if c.stamp_ns == last else "out_of_order"
             self.diag.drop(reason, f"ego '{c.agent_id}' stamp {c.stamp_ns} ns does not advance "

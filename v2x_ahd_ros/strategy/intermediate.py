@@ -50,18 +50,18 @@ class IntermediateStrategy(Strategy):
     ego_warmup = ("fuse",)
 
     def share(self, runner: Any, sweep: AgentSweep, spec: Any, timings: Any = None) -> Shared:
-        from v2x_ahd_ros.features import ENCODING_DENSE, ENCODING_SPARSE_COO, encode_feature
+        from v2x_ahd_ros.features import ENCODING_AUTO, encode_feature
 
         fmap = runner.encode(sweep.points, sweep.sensor_height, timings)
-        # A fusion method that selects the shared cells (agent_select) zeroes the others: the
-        # sparse encoding then carries only the shared cells.
-        selective = bool(getattr(runner.model, "shares_selectively", False))
+        # The smallest encoding of this map: a fusion method that selects the shared cells
+        # (agent_select) zeroes the others (sparse cells win), ReLU maps have many zero values
+        # (value bitmask wins), else dense. All decode bit-identically.
         return Shared(feature=encode_feature(
             fmap, spec, agent_id=sweep.agent_id, agent_type=sweep.agent_type,
             stamp_ns=sweep.stamp_ns, frame_id=sweep.frame_id, T_map_sensor=sweep.T_map_sensor,
             sensor_height=sweep.sensor_height, sequence=sweep.sequence,
             world_frame_id=sweep.world_frame_id,
-            encoding=ENCODING_SPARSE_COO if selective else ENCODING_DENSE))
+            encoding=ENCODING_AUTO))
 
     def combine(self, runner: Any, cfg: Any, group: Sequence[Contribution], T_ego: np.ndarray,
                 ego_sensor_height: float, timings: Any = None) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,42 @@
+"""60-second soak of the real node suite (bench/soak.py): 5 encoder processes + the ego's fusion
+process with the shipped compact checkpoint, fed 10 Hz sweeps of 5 agents by the looping,
+restamping player. No process crashes, every node stops cleanly, every cloud played is
+accounted for (processed, dropped under a reason, lost on the way as counted by the node, or
+still queued), the ego's fusion keeps producing frames, and no node's resident memory climbs
+after warm-up (the 10-minute figures are in bench/README.md)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _soak_module():
+    spec = importlib.util.spec_from_file_location("soak", REPO / "bench" / "soak.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_soak_60s(tmp_path: Path) -> None:
+    soak = _soak_module()
+    res = soak.run_soak(1.0, workdir=tmp_path, warmup_s=30.0, sample_s=2.0)
+    print(soak.report(res, 30.0))
+    assert not res.crashed, res.crashed
+    assert set(res.exit_codes.values()) == {0}, res.exit_codes
+    for agent, row in res.ledger.items():
+        if agent == "fusion":
+            continue
+        assert row["played"] >= 100, row                   # >= 10 s worth of sweeps per agent
+        assert row["unaccounted"] == 0, (agent, row)
+        assert row["published"] >= 0.2 * row["played"], (agent, row)
+    ego = res.ledger[soak.EGO]
+    assert 0 < res.ledger["fusion"]["frames"] <= ego["published"]
+    assert res.ledger["fusion"]["frames"] >= 0.9 * ego["published"], res.ledger["fusion"]
+    for proc, series in res.rss_mb.items():
+        after = [v for t, v in series if t >= 30.0]
+        assert len(after) >= 5, (proc, series)
+        # 30 s after warm-up: a leak of 1 MB/min would be 0.5 MB; allow allocator noise.
+        assert max(after) - after[0] < 16.0, (proc, after)
