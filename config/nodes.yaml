@@ -59,7 +59,7 @@
     markers_topic: ""            # default /<ego>/markers
     marker_lifetime_s: 0.3
     max_discovered_topics: 16    # subscriptions discovery may create (ego included); more: drop
-    qos_depth: 10
+    qos_depth: 30                # per agent topic, reliable keep last N (losses: dds_lost)
     poll_period_s: 0.01
     diagnostics_period_s: 1.0
     warn_period_s: 2.0

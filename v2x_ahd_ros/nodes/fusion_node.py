@@ -52,7 +52,7 @@ DEFAULTS = {
     "future_tolerance_s": 0.5, "ego_sensor_height": 1.8,
     "detections_topic": "", "markers_topic": "", "marker_lifetime_s": 0.3,
     "max_discovered_topics": 16,
-    "qos_depth": 10, "poll_period_s": 0.01, "diagnostics_period_s": 1.0, "warn_period_s": 2.0,
+    "qos_depth": 30, "poll_period_s": 0.01, "diagnostics_period_s": 1.0, "warn_period_s": 2.0,
 }
 _NAME = re.compile(r"^/([A-Za-z][A-Za-z0-9_]*)/([a-z_]+)$")
 
@@ -96,6 +96,8 @@ class FusionNode(Node):
 
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._subscribed: set[str] = set()
+        self._subs: dict[str, Any] = {}
+        self._last_seq: dict[str, int] = {}
         self._refused: set[str] = set()          # discovered beyond max_discovered_topics
         # One raw-message reader per payload kind (the strategy names the kind).
         self._payload_sub = {
@@ -130,11 +132,31 @@ class FusionNode(Node):
         q = reliable_qos(self.p["qos_depth"])
         payload = self.strategy.payload
         msg_cls, callback = self._payload_sub
-        self.create_subscription(msg_cls(), payload.topic(agent),
-                                 lambda b, a=agent, cb=callback: cb(a, b), q, raw=True)
+        # (raw, info) callbacks: ``_rx`` counts messages that never arrived (sequence gaps).
+        topic = payload.topic(agent)
+        self._subs[topic] = self.create_subscription(
+            msg_cls(), topic, lambda b, i, a=agent, cb=callback, t=topic: (
+                self._rx(t, i), cb(a, b)), q, raw=True)
         if payload.with_pose:
-            self.create_subscription(PoseStamped, f"/{agent}/shared_pose",
-                                     lambda b, a=agent: self._on_pose(a, b), q, raw=True)
+            pt = f"/{agent}/shared_pose"
+            self._subs[pt] = self.create_subscription(
+                PoseStamped, pt, lambda b, i, a=agent, t=pt: (self._rx(t, i), self._on_pose(a, b)),
+                q, raw=True)
+
+    def _rx(self, topic: str, info: dict[str, Any]) -> None:
+        # One publisher per topic: a jump in its sequence numbers is messages lost before we
+        # took them (a reliable keep-last history overwritten while this node was busy).
+        seq = info.get("publication_sequence_number")
+        sub = self._subs.get(topic)
+        if seq is None or sub is None or sub.get_publisher_count() != 1:
+            self._last_seq.pop(topic, None)
+            return
+        last = self._last_seq.get(topic)
+        self._last_seq[topic] = int(seq)
+        if last is not None and seq > last + 1:
+            self.diag.drops["dds_lost"] += int(seq - last - 1)
+            self.diag.log("dds_lost", f"dropped (dds_lost): {seq - last - 1} message(s) on "
+                                      f"{topic} never reached the node")
 
     @guarded
     def _discover(self) -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import bisect
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -50,9 +51,11 @@ class EncoderParams:
     # A stamp this far behind the last sweep is a clock jump (a bag looping, a restarted
     # simulator), not a late sweep: the state is reset and processing resumes (< 0: never).
     clock_jump_s: float = 1.0
-    # Poses implying a speed above this are counted as ``pose_jump`` (still used: a pose source
-    # may legitimately re-localize; fusion sees the new pose).
-    max_speed_mps: float = 70.0
+    # A pose further than this from where the previous two predict (constant velocity; the
+    # bound grows with 0.5 * 15 m/s^2 * dt^2 for sparse poses) is a jump (localization failure,
+    # spoofing): the sweep of that stamp is not shared (``pose_jump``); later poses continue
+    # from the new position (a re-localization is accepted after one sweep). < 0: no check.
+    max_pose_jump_m: float = 2.0
 
     def __post_init__(self) -> None:
         get_strategy(self.mode)          # an unknown mode fails here, listing the valid ones
@@ -140,6 +143,8 @@ class EncoderCore:
         self.sequence = 0
         self._last_stamp: int | None = None
         self._pending: list[tuple[int, np.ndarray, int]] = []   # (stamp, points, arrival ns)
+        self._jumped: deque[tuple[int, str]] = deque(maxlen=16)  # pose stamps that jumped
+        self._kin: tuple[int, np.ndarray, np.ndarray | None] | None = None
 
     # -- inputs --------------------------------------------------------------------------------
     def on_pose(self, stamp_ns: int, T_map_sensor: np.ndarray, now_ns: int) -> list[EncoderOutput]:
@@ -157,15 +162,27 @@ class EncoderCore:
             self._reset(f"pose stamp {stamp_ns} ns is {(last - stamp_ns) / 1e9:.1f} s behind "
                         f"the last one")
             last = None
-        if last is not None and 0 < stamp_ns - last <= NS:
-            prev = self.poses.match(last, 0)
-            d = float(np.linalg.norm(np.asarray(T_map_sensor)[:3, 3] - prev[:3, 3]))
-            if d > self.p.max_speed_mps * (stamp_ns - last) / NS:
-                self.diag.note("pose_jump", f"{self.p.agent_id}: pose moved {d:.1f} m in "
-                                            f"{(stamp_ns - last) / 1e6:.0f} ms (max "
-                                            f"{self.p.max_speed_mps:.0f} m/s) at {stamp_ns} ns")
+        self._check_jump(stamp_ns, np.asarray(T_map_sensor, np.float64)[:3, 3])
         self.poses.add(stamp_ns, np.asarray(T_map_sensor, np.float64))
         return self._drain(now_ns)
+
+    def _check_jump(self, stamp_ns: int, pos: np.ndarray) -> None:
+        kin = self._kin                        # (stamp, position, velocity or None)
+        if kin is not None and stamp_ns <= kin[0]:
+            return                             # an older or repeated pose: no kinematics
+        if kin is None or stamp_ns - kin[0] > NS or self.p.max_pose_jump_m < 0:
+            self._kin = (stamp_ns, pos, None)
+            return
+        dt = (stamp_ns - kin[0]) / NS
+        if kin[2] is not None:
+            dev = float(np.linalg.norm(pos - (kin[1] + kin[2] * dt)))
+            bound = max(self.p.max_pose_jump_m, 7.5 * dt * dt)
+            if dev > bound:
+                self._jumped.append((stamp_ns, f"pose is {dev:.1f} m from where its motion "
+                                               f"predicts (max {bound:.1f} m)"))
+                self._kin = (stamp_ns, pos, kin[2])          # re-localize, keep the velocity
+                return
+        self._kin = (stamp_ns, pos, (pos - kin[1]) / dt)
 
     @property
     def _jump_ns(self) -> float:
@@ -182,6 +199,8 @@ class EncoderCore:
                                               "dropped by the reset")
         self._pending = []
         self._last_stamp = None
+        self._kin = None
+        self._jumped.clear()
         self.poses = PoseBuffer(self.poses.size)
 
     @property
@@ -274,6 +293,12 @@ class EncoderCore:
                                    f"stamp: {latest})")
                 else:
                     keep.append((stamp, pts, arrived))
+                continue
+            jump = next((why for s, why in self._jumped if abs(s - stamp) <= tol), None)
+            if jump is not None:
+                self.diag.drop("pose_jump", f"{self.p.agent_id}: cloud at stamp {stamp} ns not "
+                                            f"shared: {jump}")
+                self._last_stamp = stamp
                 continue
             res = self._process(stamp, pts, T)
             if res is not None:
