@@ -8,6 +8,7 @@ after warm-up (the 10-minute figures are in bench/README.md)."""
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -16,6 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 def _soak_module():
     spec = importlib.util.spec_from_file_location("soak", REPO / "bench" / "soak.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules["soak"] = mod          # dataclasses look their module up while being built
     spec.loader.exec_module(mod)
     return mod
 
