@@ -347,7 +347,11 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
                 time.sleep(0.05)
         ego_points = ego_info.points_topic
         cloud_topics = {a.points_topic for a in used_info}
-        subs = player.wait_for_subscribers(sorted(cloud_topics), timeout=20.0)
+        # Every played input of the encoders (clouds and poses) must be matched before the first
+        # sweep, or that sweep is lost to discovery.
+        inputs = {t for a in used_info for t in (a.points_topic, a.pose_topic)
+                  if t in player.publishers}
+        subs = player.wait_for_subscribers(sorted(inputs), timeout=20.0)
         missing = [t for t, n in subs.items() if n == 0]
         if missing:
             raise TimeoutError(f"no subscriber on {missing} after 20 s (encoder nodes?)")
