@@ -39,6 +39,7 @@ setup(
             "v2x-ahd-play = v2x_ahd_ros.tools.play:main",
             "v2x-ahd-record = v2x_ahd_ros.tools.record:main",
             "v2x-ahd-bag-repair = v2x_ahd_ros.tools.bag_repair:main",
+            "v2x-ahd-relay = v2x_ahd_ros.tools.relay:main",
             "v2x-ahd-launch = v2x_ahd_ros.tools.launch:main",
             "v2x-ahd-demo = v2x_ahd_ros.tools.demo:main",
             "encoder_node = v2x_ahd_ros.nodes.encoder_node:main",

@@ -223,6 +223,8 @@ def test_encoder_killed_and_restarted(rig: Rig) -> None:
     rig.wait_for(last, 15.0)          # the restart's start-up load may have delayed everyone
     fused = rig.by_stamp()
     later = sorted(s for s in fused if s >= first)
+    print(f"fault kill/restart: agents fused while cav_1 dead {[fused.get(s) for s in dead]}, "
+          f"from its first feature on {[fused[s] for s in later]}")
     # within one frame of its return: the frame of its first feature or the next one has it
     assert 3 in [fused[s] for s in later[:2]], (
         {s: fused[s] for s in later}, first, max(fused), len(rig.dets), len(rig.fused),
@@ -246,6 +248,9 @@ def test_link_delay_300ms(rig: Rig) -> None:
     # without the late agent; when the ego's own encoder lags by more than the delay margin
     # a late feature is within max_age of the ego sweep again and rightly fused
     got = [fused[s] for s in stamps[5:] if s in fused]
+    print(f"fault 300 ms delay: {len(rig.dets) - n_det} frames for {ego} ego features, agents "
+          f"fused {[fused.get(s) for s in stamps]}, stale drops "
+          f"+{_n(v1, 'drop/stale') - _n(v0, 'drop/stale')}")
     assert got.count(2) >= 0.6 * len(got), {s: fused.get(s) for s in stamps}
     # every late feature of cav_1 is counted (stale: older than max_age behind the ego)
     assert _n(v1, "drop/stale") - _n(v0, "drop/stale") >= 8, (v0, v1)
@@ -288,6 +293,9 @@ def test_loss_20pct_on_best_effort_clouds(rig: Rig) -> None:
         assert ego_pub[a] + drops == got, (a, before[a], after[a])      # each one accounted
     fused = rig.by_stamp()
     frames = [s for s in stamps if s in fused]
+    print(f"fault 20% cloud loss: relay forwarded {forwarded}, dropped {dropped}; ego frames "
+          f"{len(frames)} = ego features {ego_pub['cav_0']}; agents fused "
+          f"{[fused[s] for s in frames]}")
     # every ego sweep that arrived gave exactly one frame, with whoever else arrived
     assert len(rig.dets) - n_det == ego_pub["cav_0"] == len(frames)
     assert {fused[s] for s in frames} <= {1, 2, 3} and 3 in {fused[s] for s in frames}
@@ -300,11 +308,14 @@ def test_pose_jump_5m(rig: Rig) -> None:
     jumped = rig.step(6, pose_offset={"cav_1": np.array([5.0, 0.0, 0.0])})
     rig.wait_for(jumped[-1])
     v1 = rig.values("cav_1")
-    assert _n(v1, "drop/pose_jump") - _n(v0, "drop/pose_jump") == 1, v1
+    n_jump = _n(v1, "drop/pose_jump") - _n(v0, "drop/pose_jump")
+    assert n_jump == 1, v1
     sent = {m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec: m
             for m in rig.f1[n_f1:]}
     assert jumped[0] not in sent                 # the jump's sweep is not shared
     assert all(s in sent for s in ok + jumped[1:])
+    print(f"fault 5 m pose jump: pose_jump drops +{n_jump}; cav_1 features sent for "
+          f"{sum(s in sent for s in ok + jumped)} of {len(ok + jumped)} sweeps (not the jump's)")
     # later sweeps carry the new position (a re-localization is believed after one sweep)
     x = sent[jumped[-1]].sensor_pose.position.x
     assert abs(x - (rig.frame.poses["cav_1"][0, 3] + 5.0)) < 1e-6
@@ -325,6 +336,10 @@ def test_clock_jumps_backwards(rig: Rig) -> None:
     for h in v0:
         assert _n(v1[h], "count/clock_jump_back") - _n(v0[h], "count/clock_jump_back") == 1, v1
     fused = rig.by_stamp()
+    resets = {h: _n(v1[h], "count/clock_jump_back") - _n(v0[h], "count/clock_jump_back")
+              for h in v0}
+    print(f"fault clock 5 s back: clock_jump_back counts {resets}, agents fused after the "
+          f"jump {[fused.get(s) for s in back]}")
     assert all(s in fused for s in back[1:]), [s in fused for s in back]
     tail = [fused[s] for s in back[3:]]
     assert tail.count(3) >= len(tail) - 2, {s: fused[s] for s in back}
