@@ -181,7 +181,8 @@ def test_fusion_survives_bad_features(rig):
         feature_msg(f1, grid={**f1["grid"], "cell_x": 0.8}),                     # grid
         feature_msg(f1, model_id="deadbeef0000"),                                # model_id
         feature_msg(f1, payload=f1["payload"][: len(f1["payload"]) // 2]),      # truncated
-        feature_msg(f1, payload=np.full(c * h * w, np.nan, "<f2").tobytes()),   # NaN
+        feature_msg(f1, encoding=0,                                               # NaN
+                    payload=np.full(c * h * w, np.nan, "<f2").tobytes()),
         feature_msg(f1, agent_id="cav_7"),                                       # mismatch
     ]
     for m in bad:
