@@ -121,7 +121,7 @@ def test_flood_of_malformed_clouds_keeps_good_sweeps(tmp_path: Path, domain: int
         start = time.monotonic()
         for i in range(n_good):
             stamp = t0 + i * 100_000_000
-            rig.pub_pose.publish(pose_msg(rig.frames[i % 10].poses["cav_0"], stamp))
+            rig.pub_pose.publish(pose_msg(rig.frames[0].poses["cav_0"], stamp))   # parked: no jumps
             rig.pub_cloud.publish(good[i])
             # 20 malformed clouds spread over the next 100 ms: 200 per second
             for k in range(20):
@@ -161,7 +161,7 @@ def test_huge_cloud_bounded_memory(tmp_path: Path, domain: int, limit: int) -> N
         # Warm up with ordinary sweeps so the baseline includes the model's working memory.
         for i in range(5):
             stamp = t0 + i * 100_000_000
-            rig.pub_pose.publish(pose_msg(rig.frames[i].poses["cav_0"], stamp))
+            rig.pub_pose.publish(pose_msg(rig.frames[0].poses["cav_0"], stamp))
             rig.probe.spin_for(0.05)
             rig.pub_cloud.publish(cloud_msg(rig.frames[i].clouds["cav_0"], stamp, "cav_0/lidar"))
             rig.probe.spin_for(0.3)
