@@ -56,15 +56,23 @@
     shared_points_topic: ""
     # late, early: matched pose (empty: /<agent>/shared_pose)
     shared_pose_topic: ""
-    # cloud subscription: sensor-data QoS, keep last N [1..10000]
-    qos_depth: 1
+    # cloud subscription: sensor-data QoS, keep last N (a flood of bad clouds must not push good
+    # sweeps out while one is encoded; the middleware may hold up to N samples of the largest
+    # size) [1..10000]
+    qos_depth: 32
     # pose / tf subscriptions, keep last N [1..10000]
     pose_qos_depth: 50
     # outputs: reliable, keep last N [1..10000]
     out_qos_depth: 5
-    # larger clouds are subsampled deterministically to this many [1..1e+07; changeable at run
-    # time]
+    # larger clouds are subsampled deterministically to this many (from the raw buffer, before
+    # conversion) [1..1e+07; changeable at run time]
     max_points: 200000
+    # clouds with more data bytes are refused unread (cloud_too_large; 0: no limit)
+    # [0..4.61169e+18]
+    max_cloud_bytes: 64000000
+    # converted clouds waiting for the model (worker thread); more: the oldest is dropped
+    # (queue_overflow) [1..1000]
+    max_queued_clouds: 2
     # the nearest pose within this of the cloud stamp matches [0..10; changeable at run time]
     pose_tolerance_s: 0.02
     # a cloud waits this long for its pose, then: drop missing_pose [0..60; changeable at run
@@ -73,7 +81,13 @@
     # stamps further ahead of the node clock are dropped (< 0 disables) [-1..3600; changeable at
     # run time]
     future_tolerance_s: 0.5
-    # timer that expires clouds still waiting for a pose [0.001..3600]
+    # s; a stamp this far behind the last sweep is a clock jump (bag loop, restarted simulator):
+    # state reset, counted clock_jump_back (< 0: never) [-1..3600; changeable at run time]
+    clock_jump_s: 1.0
+    # m; a pose this far from the constant-velocity prediction: that sweep is not shared
+    # (pose_jump; < 0: no check) [-1..1e+06; changeable at run time]
+    max_pose_jump_m: 2.0
+    # worker poll that expires clouds still waiting for a pose [0.001..3600]
     poll_period_s: 0.05
     # /diagnostics period [0.001..3600]
     diagnostics_period_s: 1.0
@@ -130,8 +144,14 @@
     # a bag); cover the sweep period (the demo uses 3 periods) [0.001..3600; changeable at run
     # time]
     marker_lifetime_s: 0.3
-    # subscription depth [1..10000]
-    qos_depth: 10
+    # subscriptions discovery may create (ego included); more: refused, counted once each
+    # (discovery_cap) [1..10000]
+    max_discovered_topics: 16
+    # s; an ego stamp this far back is a clock jump: state reset, counted clock_jump_back (< 0:
+    # never) [-1..3600; changeable at run time]
+    clock_jump_s: 1.0
+    # per agent topic, reliable keep last N (losses: dds_lost) [1..10000]
+    qos_depth: 30
     # timer that fires frames whose window has passed [0.001..3600]
     poll_period_s: 0.01
     # /diagnostics period [0.001..3600]

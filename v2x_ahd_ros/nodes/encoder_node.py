@@ -4,7 +4,11 @@ A managed (lifecycle) node (``nodes.ManagedNode``): configure loads the checkpoi
 core, publishers and subscriptions; it publishes only while active; cleanup releases it all.
 Parameters: ``runtime/params.py`` ``EncoderNodeParams`` (declared with descriptors).
 
-Subscribes ``points_topic`` (PointCloud2, sensor-data QoS, keep last ``qos_depth``) and the pose:
+Subscribes ``points_topic`` (PointCloud2, sensor-data QoS, keep last ``qos_depth``; raw bytes,
+read by :mod:`v2x_ahd_ros.runtime.cloud_intake`: malformed or oversized clouds
+(``max_cloud_bytes``) are refused before any conversion, big ones subsampled from the buffer;
+every cloud is counted as ``received``, clouds the middleware lost as ``dds_lost`` drops) and
+the pose:
 
 * ``pose_source: pose``: PoseStamped on ``pose_topic`` (in ``world_frame``);
 * ``pose_source: tf``: ``tf_topic`` (volatile) and ``tf_static_topic`` (transient local) into a
@@ -13,6 +17,9 @@ Subscribes ``points_topic`` (PointCloud2, sensor-data QoS, keep last ``qos_depth
   between /tf stamps). A cloud whose chain is not available yet waits (re-tried on every tf
   message) up to ``pose_wait_s``, then is dropped (``missing_pose``, with the tf error counted
   under its reason, e.g. ``count/tf_extrapolation``).
+
+The core (model) runs on a worker thread behind a bounded queue (``max_queued_clouds``;
+:mod:`v2x_ahd_ros.runtime.worker`), so subscriptions are served while a sweep is encoded.
 
 Publishes the payload of its cooperation strategy (``mode``; ``v2x_ahd_ros.strategy``):
 
@@ -58,9 +65,11 @@ from v2x_ahd_ros.nodes import (
     watch_params,
 )
 from v2x_ahd_ros.pointcloud import PointCloudError, cloud_to_xyzi, xyzi_to_cloud_fields
+from v2x_ahd_ros.runtime.cloud_intake import CloudRejected, parse_cloud, subsample_raw
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
 from v2x_ahd_ros.runtime.encoder_core import EncoderCore, EncoderOutput, EncoderParams
 from v2x_ahd_ros.runtime.params import EncoderNodeParams
+from v2x_ahd_ros.runtime.worker import CoreWorker
 from v2x_ahd_ros.security.plausibility import PlausibilityError, check_pose
 from v2x_ahd_ros.strategy import get_strategy
 from v2x_ahd_ros.tf import TfBuffer, TfError
@@ -87,9 +96,11 @@ class EncoderNode(ManagedNode):
             agent_id=v.agent_id, agent_type=v.agent_type, sensor_height=v.sensor_height,
             mode=v.mode, frame_id=v.sensor_frame, world_frame_id=v.world_frame,
             max_points=v.max_points, pose_tolerance_s=v.pose_tolerance_s,
-            pose_wait_s=v.pose_wait_s, future_tolerance_s=v.future_tolerance_s)
+            pose_wait_s=v.pose_wait_s, future_tolerance_s=v.future_tolerance_s,
+            clock_jump_s=v.clock_jump_s, max_pose_jump_m=v.max_pose_jump_m)
         self.diag = Diagnostics(v.agent_id, self.get_logger().warning, v.warn_period_s)
         self.core: EncoderCore | None = None
+        self.worker: CoreWorker | None = None    # runs the core's calls, made at configure
         self.signer: Any = None          # security.verify.Signer, loaded at configure
         self.pub_auth: Any = None        # late/early: the signed attestations
         self.tf: TfBuffer | None = None
@@ -141,8 +152,12 @@ class EncoderNode(ManagedNode):
 
         self.pub_diag = self.publisher(DiagnosticArray, "/diagnostics", 10)
         self._points_topic = v.points_topic or f"/{agent}/lidar/points"
-        self.subscription(PointCloud2, self._points_topic, self._on_cloud,
-                          sensor_qos(v.qos_depth))
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
+        self._last_seq: int | None = None
+        self._cloud_sub = self.subscription(
+            PointCloud2, self._points_topic, self._on_cloud, sensor_qos(v.qos_depth),
+            raw=True, event_callbacks=SubscriptionEventCallbacks(message_lost=self._on_lost))
         if v.pose_source == "pose":
             self.subscription(PoseStamped, v.pose_topic or f"/{agent}/pose", self._on_pose,
                               reliable_qos(v.pose_qos_depth))
@@ -156,7 +171,12 @@ class EncoderNode(ManagedNode):
                                            depth=v.pose_qos_depth, on_update=self._on_tf,
                                            on_error=self._on_tf_error)
             self._made += [("sub", s) for s in self._tf_listener.subs]
-        self.timer(v.poll_period_s, self._on_poll)
+        # The core (model) runs on its own thread: callbacks only take, check and convert, so
+        # the subscriptions are served while a sweep is encoded (runtime/worker.py). The worker
+        # also polls the core every poll_period_s.
+        self.worker = CoreWorker(self._on_poll, self.diag.drop,
+                                 poll_period_s=v.poll_period_s,
+                                 max_clouds=v.max_queued_clouds, name=f"{agent} core")
         self.timer(v.diagnostics_period_s, self._on_diag)
         dev, mid = (runner.device, runner.model_id) if runner else ("none", "-")
         pose = (f"tf {v.world_frame} -> {self.params.frame_id}" if v.pose_source == "tf"
@@ -178,6 +198,9 @@ class EncoderNode(ManagedNode):
         return signer
 
     def release(self) -> None:
+        if self.worker is not None:     # first: no core call may run once the core is gone
+            self.worker.stop()
+            self.worker = None
         super().release()
         self.core = None             # the model goes with it
         self.signer, self.pub_auth = None, None
@@ -190,21 +213,54 @@ class EncoderNode(ManagedNode):
 
     # -- callbacks -----------------------------------------------------------------------------
     @guarded
-    def _on_cloud(self, msg: PointCloud2) -> None:
+    def _on_cloud(self, raw: bytes, info: dict[str, Any]) -> None:
         if self.inactive_input():
             return
-        stamp = stamp_ns(msg.header.stamp)
+        self.diag.count("received")
+        self._count_gap(info.get("publication_sequence_number"))
+        agent, topic = self.params.agent_id, self._points_topic
         try:
-            pts, stats = cloud_to_xyzi(msg)
-        except PointCloudError as exc:
-            self.diag.drop("malformed_cloud", f"{self.params.agent_id}: cloud at stamp {stamp} "
-                                              f"ns on {self._points_topic}: {exc}")
+            cloud = parse_cloud(raw, max_bytes=int(self.values.max_cloud_bytes) or None)
+        except CloudRejected as exc:
+            self.diag.drop(exc.reason, f"{agent}: cloud of {len(raw)} bytes on {topic}: {exc}")
             return
+        cloud = subsample_raw(cloud, self.params.max_points)
+        del raw
+        where = f"{agent}: cloud at stamp {cloud.stamp_ns} ns on {topic}"
+        if cloud.subsampled_from:
+            self.diag.note("subsampled", f"{where} has {cloud.subsampled_from} points > "
+                                         f"max_points {self.params.max_points}: subsampled "
+                                         "deterministically before conversion")
+        try:
+            pts, stats = cloud_to_xyzi(cloud)
+        except PointCloudError as exc:
+            self.diag.drop("malformed_cloud", f"{where}: {exc}")
+            return
+        t, stamp, frame = now_ns(self), cloud.stamp_ns, cloud.frame_id
         if self.tf is not None:
-            # The pose first (exact stamp), so the core matches the cloud at once.
+            # The pose first (exact stamp; queued before the cloud), so the core matches at once.
             self._tf_pose(stamp, new_cloud=True)
-        self._publish(self.core.on_cloud(pts, stamp, now_ns(self), msg.header.frame_id,
-                                         stats.nonfinite_dropped))
+        self.worker.submit(lambda: self._publish(self.core.on_cloud(
+            pts, stamp, t, frame, stats.nonfinite_dropped)), cloud=True, what=where)
+
+    def _count_gap(self, seq: int | None) -> None:
+        # With one publisher, a jump in its sequence numbers is clouds lost on the way (history
+        # overwritten before we took them, which DDS does not report as lost).
+        if seq is None or self._cloud_sub.get_publisher_count() != 1:
+            self._last_seq = None
+            return
+        last, self._last_seq = self._last_seq, int(seq)
+        if last is not None and seq > last + 1:
+            self.diag.drops["dds_lost"] += int(seq - last - 1)
+            self.diag.log("dds_lost", f"dropped (dds_lost): {seq - last - 1} cloud(s) on "
+                                      f"{self._points_topic} never reached the node")
+
+    def _on_lost(self, info: Any) -> None:
+        # Samples the middleware dropped before we could take them (e.g. history overflow).
+        n = int(info.total_count_change)
+        self.diag.drops["dds_lost"] += n
+        self.diag.log("dds_lost", f"dropped (dds_lost): {n} cloud(s) on {self._points_topic} "
+                                  f"lost in the middleware")
 
     def _tf_pose(self, stamp: int, new_cloud: bool = False) -> bool:
         """Look the chain up at ``stamp``; on success hand the pose to the core (True). On
@@ -226,7 +282,9 @@ class EncoderNode(ManagedNode):
                                              f"{d:.4g} m from the map origin, beyond "
                                              f"{self.values.max_position_m:g} m")
             return True
-        self._publish(self.core.on_pose(stamp, T, now_ns(self)))
+        t = now_ns(self)
+        self.worker.submit(lambda: self._publish(self.core.on_pose(stamp, T, t)),
+                           what=f"tf pose at {stamp} ns")
         return True
 
     @guarded
@@ -260,7 +318,9 @@ class EncoderNode(ManagedNode):
         except ValueError as exc:
             self.diag.drop("bad_pose", f"{self.params.agent_id}: pose at {stamp} ns: {exc}")
             return
-        self._publish(self.core.on_pose(stamp, T, now_ns(self)))
+        t = now_ns(self)
+        self.worker.submit(lambda: self._publish(self.core.on_pose(stamp, T, t)),
+                           what=f"pose at {stamp} ns")
 
     @guarded
     def _on_poll(self) -> None:
@@ -271,14 +331,15 @@ class EncoderNode(ManagedNode):
         for stamp, (since, reason, text) in list(self._tf_waiting.items()):
             if now - since > wait:
                 # The core drops the cloud as missing_pose; say why tf could not give it.
-                del self._tf_waiting[stamp]
+                self._tf_waiting.pop(stamp, None)     # (the executor thread may too)
                 self.diag.note(reason or "tf_lookup", f"{self.params.agent_id}: no transform "
                                f"for the cloud at {stamp} ns after {wait:.2f} s: {text}")
         self._publish(self.core.poll(now_ns(self)))
 
     @guarded
     def _on_diag(self) -> None:
-        extra = {"mode": self.params.mode}
+        extra = {"mode": self.params.mode,
+                 "count/queued": str(self.core.pending_count + self.worker.queued_clouds)}
         if self._tf_listener is not None:
             extra["tf_frames"] = " ".join(self.tf.frames())
         self.pub_diag.publish(diagnostic_array(self, self.diag, self.params.agent_id, extra))

@@ -65,6 +65,7 @@ class FusionParams:
     ego_sensor_height: float = 1.8      # early mode (the ego's cloud carries no height)
     frame_id: str = ""                  # default <ego>/lidar
     buffer_per_agent: int = 8           # unused contributions kept per agent (oldest dropped)
+    clock_jump_s: float = 1.0           # an ego stamp this far back is a clock jump: reset (<0 off)
 
     def __post_init__(self) -> None:
         get_strategy(self.mode)          # an unknown mode fails here, listing the valid ones
@@ -354,6 +355,19 @@ class FusionCore:
         # fired). A stamp ahead of the clock (inside the tolerance) is fused but never moves it.
         pending = [f.ego.stamp_ns for f in self._frames if not f.ahead]
         last = max(pending) if pending else self._order_ref
+        jump = self.p.clock_jump_s
+        if last is not None and jump >= 0 and last - c.stamp_ns > jump * NS:
+            # A looping bag or restarted simulator: start over instead of refusing every
+            # sweep until the clock catches up. Waiting frames and contributions are dropped.
+            self.diag.count("clock_jump_back")
+            self.diag.log("clock_jump_back", f"ego '{c.agent_id}' stamp {c.stamp_ns} ns is "
+                                             f"{(last - c.stamp_ns) / 1e9:.1f} s behind: state "
+                                             "reset")
+            n = len(self._frames) + sum(len(b) for b in self._buf.values())
+            if n:
+                self.diag.drops["clock_jump_back"] += n
+            self._frames, self._buf, self._used = [], {}, {}
+            self._last_ego_stamp = self._order_ref = last = None
         if last is not None and c.stamp_ns <= last or any(
                 f.ego.stamp_ns == c.stamp_ns for f in self._frames):
             same = c.stamp_ns == last or any(f.ego.stamp_ns == c.stamp_ns for f in self._frames)

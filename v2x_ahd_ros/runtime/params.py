@@ -138,12 +138,21 @@ class EncoderNodeParams:
     shared_points_topic: str = param("", "early output (empty: `/<agent>/shared_points`)")
     shared_pose_topic: str = param("", "late, early: matched pose (empty: "
                                        "`/<agent>/shared_pose`)")
-    qos_depth: int = param(1, "cloud subscription: sensor-data QoS, keep last N", range=_DEPTH)
+    qos_depth: int = param(32, "cloud subscription: sensor-data QoS, keep last N (a flood of "
+                               "bad clouds must not push good sweeps out while one is encoded; "
+                               "the middleware may hold up to N samples of the largest size)",
+                           range=_DEPTH)
     pose_qos_depth: int = param(50, "pose / tf subscriptions, keep last N", range=_DEPTH)
     out_qos_depth: int = param(5, "outputs: reliable, keep last N", range=_DEPTH)
     max_points: int = core_param(EncoderParams, "max_points", "larger clouds are subsampled "
-                                 "deterministically to this many", read_only=False,
-                                 range=(1, 10_000_000))
+                                 "deterministically to this many (from the raw buffer, "
+                                 "before conversion)", read_only=False, range=(1, 10_000_000))
+    max_cloud_bytes: int = param(64_000_000, "clouds with more data bytes are refused unread "
+                                             "(`cloud_too_large`; 0: no limit)",
+                                 range=(0, 2**62))
+    max_queued_clouds: int = param(2, "converted clouds waiting for the model (worker thread); "
+                                      "more: the oldest is dropped (`queue_overflow`)",
+                                   range=(1, 1000))
     pose_tolerance_s: float = core_param(EncoderParams, "pose_tolerance_s", "the nearest pose "
                                          "within this of the cloud stamp matches",
                                          read_only=False, range=(0.0, 10.0))
@@ -153,8 +162,16 @@ class EncoderNodeParams:
     future_tolerance_s: float = core_param(EncoderParams, "future_tolerance_s", "stamps further "
                                            "ahead of the node clock are dropped (< 0 disables)",
                                            read_only=False, range=(-1.0, 3600.0))
-    poll_period_s: float = param(0.05, "timer that expires clouds still waiting for a pose",
-                                 range=_PERIOD)
+    clock_jump_s: float = core_param(EncoderParams, "clock_jump_s", "s; a stamp this far behind "
+                                     "the last sweep is a clock jump (bag loop, restarted "
+                                     "simulator): state reset, counted `clock_jump_back` (< 0: "
+                                     "never)", read_only=False, range=(-1.0, 3600.0))
+    max_pose_jump_m: float = core_param(EncoderParams, "max_pose_jump_m", "m; a pose this far "
+                                        "from the constant-velocity prediction: that sweep is not "
+                                        "shared (`pose_jump`; < 0: no check)", read_only=False,
+                                        range=(-1.0, 1e6))
+    poll_period_s: float = param(0.05, "worker poll that expires clouds still waiting for a "
+                                       "pose", range=_PERIOD)
     diagnostics_period_s: float = param(1.0, "`/diagnostics` period", range=_PERIOD)
     warn_period_s: float = param(2.0, "warning throttle: one warning per drop reason per period",
                                  range=(0.0, 3600.0))
@@ -208,7 +225,15 @@ class FusionNodeParams:
                                           "its arrival (bag time when played from a bag); cover "
                                           "the sweep period (the demo uses 3 periods)",
                                      read_only=False, range=(0.001, 3600.0))
-    qos_depth: int = param(10, "subscription depth", range=_DEPTH)
+    max_discovered_topics: int = param(16, "subscriptions discovery may create (ego included); "
+                                           "more: refused, counted once each (`discovery_cap`)",
+                                       range=(1, 10000))
+    clock_jump_s: float = core_param(FusionParams, "clock_jump_s", "s; an ego stamp this far "
+                                     "back is a clock jump: state reset, counted "
+                                     "`clock_jump_back` (< 0: never)", read_only=False,
+                                     range=(-1.0, 3600.0))
+    qos_depth: int = param(30, "per agent topic, reliable keep last N (losses: `dds_lost`)",
+                           range=_DEPTH)
     poll_period_s: float = param(0.01, "timer that fires frames whose window has passed",
                                  range=_PERIOD)
     diagnostics_period_s: float = param(1.0, "`/diagnostics` period", range=_PERIOD)
