@@ -125,16 +125,10 @@ def test_detections_round_trip_through_the_moved_module() -> None:
     assert back.classes == ["car", "van"] and back.ids == ["3", "4"]
 
 
-def test_old_import_paths_are_the_new_modules() -> None:
-    import v2x_ahd_ros.bag.detections as old_det
-    import v2x_ahd_ros.convert.detections as new_det
-    import v2x_ahd_ros.convert.pointcloud as new_pc
-    import v2x_ahd_ros.pointcloud as old_pc
+def test_runtime_markers_is_convert_markers() -> None:
     from v2x_ahd_ros.convert.markers import build_marker_array
     from v2x_ahd_ros.runtime import markers
 
-    assert old_pc is new_pc and old_det is new_det
-    assert old_pc.FLOAT32 == 7 and old_pc._data_bytes is new_pc._data_bytes
     assert markers.build_marker_array is build_marker_array
 
 

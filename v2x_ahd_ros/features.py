@@ -20,6 +20,10 @@ Encodings (``encoding`` field):
 bit-identical tensor. :func:`encode_feature` picks the encoding by default (``encoding="auto"``):
 the smallest payload of the three, dense on ties.
 
+The .msg (``msg_schemas/v2x_ahd_msgs/msg/CooperativeFeature.msg``) declares only constants 0 and 1
+and still calls 1 "reserved": its text is left unchanged on purpose (a change would change the
+type hash, and every peer would have to be rebuilt). The codes above are the authority.
+
 Decoding validates everything a receiver must not trust (shape, dtype, encoding, grid, model id,
 payload size, sparse indices, NaN/Inf) and raises :class:`FeatureError` whose ``reason`` is a short
 code for drop counters and whose message names the agent, stamp and problem.
@@ -69,7 +73,7 @@ AGENT_VEHICLE, AGENT_INFRASTRUCTURE = 0, 1
 DTYPE_FLOAT16, DTYPE_FLOAT32 = 1, 2
 ENCODING_DENSE, ENCODING_SPARSE_COO, ENCODING_SPARSE_MASK = 0, 1, 2
 _ENCODINGS = (ENCODING_DENSE, ENCODING_SPARSE_COO, ENCODING_SPARSE_MASK)
-ENCODING_AUTO = "auto"      # encode_feature only: the smaller of the two (never on the wire)
+ENCODING_AUTO = "auto"      # encode_feature only: the smallest of the three (never on the wire)
 _WIRE_DTYPES = {DTYPE_FLOAT16: np.dtype("<f2"), DTYPE_FLOAT32: np.dtype("<f4")}
 _DTYPE_NAMES = {"float16": DTYPE_FLOAT16, "float32": DTYPE_FLOAT32}
 GRID_KEYS = ("x_min", "y_min", "z_min", "x_max", "y_max", "z_max", "cell_x", "cell_y", "stride",
@@ -177,9 +181,9 @@ def encode_feature(tensor: np.ndarray, spec: FeatureSpec, *, agent_id: str, agen
                    encoding: int | str = ENCODING_AUTO) -> dict[str, Any]:
     """(C, H, W) float array -> CooperativeFeature field values (see :func:`fill_feature_msg`).
 
-    ``encoding``: ENCODING_DENSE, ENCODING_SPARSE_COO or ENCODING_AUTO (sparse when its payload is
-    smaller). Raises FeatureError when the tensor does not fit ``spec`` or is not finite after the
-    cast (float16 overflows beyond 65504).
+    ``encoding``: ENCODING_DENSE, ENCODING_SPARSE_COO, ENCODING_SPARSE_MASK or ENCODING_AUTO (the
+    smallest payload of the three). Raises FeatureError when the tensor does not fit ``spec`` or
+    is not finite after the cast (float16 overflows beyond 65504).
     """
     x = np.asarray(tensor)
     where = f"feature of agent '{agent_id}' stamp {stamp_ns} ns"

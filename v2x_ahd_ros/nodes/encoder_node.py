@@ -52,6 +52,8 @@ from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Float64
 
+from v2x_ahd_ros.convert.pointcloud import PointCloudError, cloud_to_xyzi, xyzi_to_cloud_fields
+from v2x_ahd_ros.convert.stamps import set_stamp
 from v2x_ahd_ros.geometry import pose_to_matrix, set_pose
 from v2x_ahd_ros.nodes import (
     ManagedNode,
@@ -64,7 +66,6 @@ from v2x_ahd_ros.nodes import (
     stamp_ns,
     watch_params,
 )
-from v2x_ahd_ros.pointcloud import PointCloudError, cloud_to_xyzi, xyzi_to_cloud_fields
 from v2x_ahd_ros.runtime.cloud_intake import CloudRejected, parse_cloud, subsample_raw
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
 from v2x_ahd_ros.runtime.encoder_core import EncoderCore, EncoderOutput, EncoderParams
@@ -364,17 +365,16 @@ class EncoderNode(ManagedNode):
         return self.signer.sign(msg) if self.signer is not None else msg
 
     def _detections_msg(self, o: EncoderOutput) -> Any:
-        from v2x_ahd_ros.bag.detections import fill_detection_array
+        from v2x_ahd_ros.convert.detections import fill_detection_array
 
         arr_cls, det_cls, hyp_cls = self._det_classes
         return fill_detection_array(arr_cls(), o.stamp_ns, self.params.frame_id, o.boxes,
                                     o.scores, ["vehicle"] * len(o.boxes), None, det_cls, hyp_cls)
 
     def _cloud_msg(self, o: EncoderOutput) -> PointCloud2:
-        sec, nsec = divmod(o.stamp_ns, 1_000_000_000)
         cf = xyzi_to_cloud_fields(o.points)
         msg = PointCloud2()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec
+        set_stamp(msg.header.stamp, o.stamp_ns)
         msg.header.frame_id = self.params.frame_id
         msg.height, msg.width = cf.height, cf.width
         msg.fields = [PointField(name=f.name, offset=f.offset, datatype=f.datatype,
@@ -396,9 +396,8 @@ class EncoderNode(ManagedNode):
                     T_map_sensor=o.T_map_sensor, world_frame_id=self.params.world_frame_id))
             self.pub_out.publish(msg)
             if self.pub_pose is not None:
-                sec, nsec = divmod(o.stamp_ns, 1_000_000_000)
                 ps = PoseStamped()
-                ps.header.stamp.sec, ps.header.stamp.nanosec = sec, nsec
+                set_stamp(ps.header.stamp, o.stamp_ns)
                 ps.header.frame_id = self.params.world_frame_id
                 set_pose(ps.pose, o.T_map_sensor)
                 self.pub_pose.publish(ps)

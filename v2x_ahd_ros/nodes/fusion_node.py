@@ -252,7 +252,7 @@ class FusionNode(ManagedNode):
     def _on_dets(self, agent: str, raw: bytes) -> None:
         if self.inactive_input():
             return
-        from v2x_ahd_ros.bag.detections import detections_to_boxes
+        from v2x_ahd_ros.convert.detections import detections_to_boxes
 
         msg = self._decode(raw, self._det_classes[0], agent, "detections")
         if msg is None:
@@ -266,7 +266,7 @@ class FusionNode(ManagedNode):
     def _on_points(self, agent: str, raw: bytes) -> None:
         if self.inactive_input():
             return
-        from v2x_ahd_ros.pointcloud import PointCloudError, cloud_to_xyzi
+        from v2x_ahd_ros.convert.pointcloud import PointCloudError, cloud_to_xyzi
 
         msg = self._decode(raw, PointCloud2, agent, "shared cloud")
         if msg is None:
@@ -312,7 +312,7 @@ class FusionNode(ManagedNode):
 
     # -- outputs -------------------------------------------------------------------------------
     def _publish(self, outputs: list[FusionOutput]) -> None:
-        from v2x_ahd_ros.bag.detections import fill_detection_array
+        from v2x_ahd_ros.convert.detections import fill_detection_array
 
         arr_cls, det_cls, hyp_cls = self._det_classes
         for o in outputs:

@@ -12,7 +12,7 @@ data stays a zero-copy view of the buffer), so that
   points, order kept) *before* conversion: conversion then touches ``max_points`` points only,
   not the whole 5 M-point cloud.
 
-The returned :class:`RawCloud` duck-types a PointCloud2 for :func:`v2x_ahd_ros.pointcloud.
+The returned :class:`RawCloud` duck-types a PointCloud2 for :func:`v2x_ahd_ros.convert.pointcloud.
 cloud_to_xyzi` (same field handling, same validation, same result as the deserialized message).
 """
 
@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from v2x_ahd_ros.pointcloud import PointFieldSpec
+from v2x_ahd_ros.convert.pointcloud import PointFieldSpec
+from v2x_ahd_ros.convert.stamps import NS_PER_S
 
 __all__ = ["CloudRejected", "RawCloud", "parse_cloud", "subsample_raw"]
 
@@ -146,7 +147,7 @@ def parse_cloud(raw: bytes | memoryview, *, max_bytes: int | None = None) -> Raw
     data = np.frombuffer(r.buf, dtype=np.uint8, count=n, offset=start)
     if sec < 0:
         raise CloudRejected("malformed_cloud", f"negative stamp seconds {sec}")
-    return RawCloud(sec * 1_000_000_000 + nsec, frame_id, height, width, fields, big,
+    return RawCloud(sec * NS_PER_S + nsec, frame_id, height, width, fields, big,
                     point_step, row_step, data, dense)
 
 

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from v2x_ahd_ros.convert.stamps import NS_PER_S
 from v2x_ahd_ros.features import FeatureError, FeatureSpec
 from v2x_ahd_ros.geometry import is_rigid_transform
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
@@ -29,7 +30,7 @@ from v2x_ahd_ros.strategy import AgentSweep, Strategy, get_strategy
 
 __all__ = ["EncoderCore", "EncoderOutput", "EncoderParams", "PoseBuffer", "subsample"]
 
-NS = 1_000_000_000
+NS = NS_PER_S
 
 
 @dataclass
@@ -325,6 +326,8 @@ class EncoderCore:
         except FeatureError as exc:
             self.diag.drop(exc.reason, str(exc))
             return None
+        for reason, n in timings.counts.items():     # post-processing drops (late mode)
+            self.diag.count(reason, n)
         seq, self.sequence = self.sequence, self.sequence + 1
         res = EncoderOutput(stamp_ns=stamp_ns, T_map_sensor=T, mode=self.p.mode,
                             feature=shared.feature, boxes=shared.boxes, scores=shared.scores,

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from v2x_ahd_ros.convert.stamps import NS_PER_S
 from v2x_ahd_ros.features import FeatureError, FeatureSpec, decode_feature, fields_from_msg
 from v2x_ahd_ros.geometry import inv_se3, is_rigid_transform, pose_to_matrix
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
@@ -49,7 +50,7 @@ from v2x_ahd_ros.strategy import Contribution, Strategy, get_strategy
 
 __all__ = ["Contribution", "FusionCore", "FusionOutput", "FusionParams", "PosePairer"]
 
-NS = 1_000_000_000
+NS = NS_PER_S
 
 
 @dataclass
@@ -461,6 +462,8 @@ class FusionCore:
         tm = Timings()
         boxes, scores = self.strategy.combine(self.runner, self.cfg, group, T_ego,
                                               self.p.ego_sensor_height, tm)
+        for reason, n in tm.counts.items():          # post-processing drops (on_ego_footprint)
+            self.diag.count(reason, n)
         stages = dict(tm.ms)
         ms = (time.perf_counter() - t0) * 1e3
         self.diag.time("compute_ms", ms)

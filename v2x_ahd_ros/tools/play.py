@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from v2x_ahd_ros.convert.stamps import NS_PER_S, ns_to_stamp, set_stamp, stamp_to_ns
 from v2x_ahd_ros.tools import configure_ros_environment
 
 __all__ = ["BagMessages", "PlayStats", "Player", "header_stamp_ns", "message_class",
@@ -94,7 +95,7 @@ def header_stamp_ns(raw: bytes) -> int:
         raise ValueError(f"serialized message of {len(raw)} bytes is too short for a header stamp")
     endian = "<" if raw[1] & 0x01 else ">"
     sec, nsec = struct.unpack_from(endian + "iI", raw, 4)
-    return sec * 1_000_000_000 + nsec
+    return sec * NS_PER_S + nsec
 
 
 class BagMessages:
@@ -140,7 +141,7 @@ def shift_header_stamp(raw: bytes, offset_ns: int) -> bytes:
         raise ValueError(f"shifted stamp {stamp} ns is negative")
     endian = "<" if raw[1] & 0x01 else ">"
     out = bytearray(raw)
-    struct.pack_into(endian + "iI", out, 4, *divmod(stamp, 1_000_000_000))
+    struct.pack_into(endian + "iI", out, 4, *ns_to_stamp(stamp))
     return bytes(out)
 
 
@@ -150,8 +151,7 @@ def _shift_tf(raw: bytes, offset_ns: int) -> bytes:
     cls = message_class(TF_TYPE)
     msg = deserialize_message(raw, cls)
     for t in msg.transforms:
-        ns = t.header.stamp.sec * 1_000_000_000 + t.header.stamp.nanosec + int(offset_ns)
-        t.header.stamp.sec, t.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+        set_stamp(t.header.stamp, stamp_to_ns(t.header.stamp) + int(offset_ns))
     return serialize_message(msg)
 
 
@@ -258,7 +258,7 @@ class Player:
 
     def _publish_clock(self, t_ns: int) -> None:
         msg = message_class("rosgraph_msgs/msg/Clock")()
-        msg.clock.sec, msg.clock.nanosec = divmod(int(t_ns), 1_000_000_000)
+        set_stamp(msg.clock, int(t_ns))
         self._clock_pub.publish(msg)
 
     def play(self, *, frame_topic: str | None = None,

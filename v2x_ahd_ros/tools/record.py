@@ -31,6 +31,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+from v2x_ahd_ros.convert.stamps import NS_PER_S
 from v2x_ahd_ros.tools import configure_ros_environment
 
 __all__ = ["DEFAULT_EXCLUDE", "Recorder", "ensure_msgtype", "main", "offered_qos",
@@ -113,7 +114,7 @@ def _rosbags_qos(profile: Any) -> Any:
 
     def t(d: Any) -> Any:
         ns = int(d.nanoseconds)
-        return QosTime(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+        return QosTime(sec=ns // NS_PER_S, nsec=ns % NS_PER_S)
 
     def enum(cls: Any, value: Any) -> Any:
         try:
