@@ -25,7 +25,7 @@ from std_msgs.msg import UInt32
 from v2x_ahd_msgs.msg import CooperativeFeature
 from vision_msgs.msg import Detection3DArray
 
-from v2x_ahd_ros.features import fill_feature_msg
+from v2x_ahd_ros.features import decode_feature, fill_feature_msg
 from v2x_ahd_ros.nodes import reliable_qos, sensor_qos
 from v2x_ahd_ros.nodes.testing import (
     NodeProcess,
@@ -127,6 +127,7 @@ def fields(rig, agent, stamp, T=None):
     core = EncoderCore(EncoderParams(agent_id=agent), rig.runner, Diagnostics(agent, print))
     core.on_pose(stamp, rig.frame.poses[agent] if T is None else T, stamp)
     (o,) = core.on_cloud(rig.frame.clouds[agent], stamp, stamp)
+    rig.spec = core.spec               # to decode what the encoder chose (dense, cells, mask)
     return o.feature
 
 
@@ -251,7 +252,7 @@ def test_extreme_but_finite_feature_is_refused_by_the_envelope(rig):
         f = fields(rig, "cav_1", tk)
         shape = f["shape"]
         x = np.full(shape, 65504.0, np.float32) if scale is None else (
-            np.frombuffer(f["payload"], "<f2").astype(np.float32).reshape(shape) * scale)
+            decode_feature(f, rig.spec).tensor * scale)
         f.update(payload=x.astype("<f2").tobytes(), sequence=1 + k, agent_id="cav_2",
                  encoding=0)
         # signed with cav_2's real key: the signature is fine, the values are not
