@@ -63,8 +63,10 @@ def test_method_runs_live_and_equals_offline(tmp_path, method, params, offset):
         dense = 3 * 4 * 16 * 32 * 2                      # 3 agents' fp16 wire maps
         if method == "where2comm":                       # sparse: only the shared cells
             assert all(b.data < dense for b in rig.bytes[-2:]), [b.data for b in rig.bytes]
-        else:
-            assert all(b.data > dense for b in rig.bytes[-2:])
+        else:   # the whole map: auto encoding (dense or value bitmask) never beats one bit per
+            # value, nor exceeds dense (+ per-message header, pose and signature bytes)
+            assert all(dense // 16 < b.data <= dense + 3 * 1024 for b in rig.bytes[-2:]), [
+                b.data for b in rig.bytes]
     finally:
         codes = rig.close()
     assert all(c == 0 for c in codes.values()), codes
