@@ -78,7 +78,7 @@ class FusionNode(ManagedNode):
             ego_id=v.ego_id, mode=v.mode, agents=tuple(a for a in v.agents if a),
             wait_s=v.wait_s, max_age_s=v.max_age_s, comm_range=v.comm_range,
             max_agents=v.max_agents, future_tolerance_s=v.future_tolerance_s,
-            ego_sensor_height=v.ego_sensor_height)
+            ego_sensor_height=v.ego_sensor_height, clock_jump_s=v.clock_jump_s)
         self.diag = Diagnostics(f"fusion {v.ego_id}", self.get_logger().warning,
                                 v.warn_period_s)
         self.core: FusionCore | None = None
@@ -87,6 +87,9 @@ class FusionNode(ManagedNode):
 
         self._det_classes = (Detection3DArray, Detection3D, ObjectHypothesisWithPose)
         self._subscribed: set[str] = set()
+        self._subs: dict[str, Any] = {}          # topic -> subscription (for publisher counts)
+        self._last_seq: dict[str, int] = {}
+        self._refused: set[str] = set()          # discovered beyond max_discovered_topics
         core_fields = {s.name: s.core_field for s in param_schema(FusionNodeParams)}
         # A changeable parameter goes to the core's params (read on every frame); the node's
         # own (marker_lifetime_s) is read from self.values on every publish.
@@ -123,6 +126,9 @@ class FusionNode(ManagedNode):
 
         self.pub_diag = self.publisher(DiagnosticArray, "/diagnostics", 10)
         self._subscribed = set()
+        self._subs = {}
+        self._last_seq = {}
+        self._refused = set()
         # One raw-message reader per payload kind (the strategy names the kind).
         self._payload_sub = {
             "feature": (self._feature_class, self._on_feature),
@@ -147,7 +153,7 @@ class FusionNode(ManagedNode):
         super().release()
         self.core = None              # the model goes with it
         self.gate = None
-        self._subscribed = set()
+        self._subscribed, self._subs, self._last_seq, self._refused = set(), {}, {}, set()
 
     # -- subscriptions -------------------------------------------------------------------------
     @staticmethod
@@ -163,15 +169,35 @@ class FusionNode(ManagedNode):
         q = reliable_qos(self.values.qos_depth)
         payload = self.strategy.payload
         msg_cls, callback = self._payload_sub
-        self.subscription(msg_cls(), payload.topic(agent),
-                          lambda b, a=agent, cb=callback: cb(a, b), q, raw=True)
+        # (raw, info) callbacks: ``_rx`` counts messages that never arrived (sequence gaps).
+        topic = payload.topic(agent)
+        self._subs[topic] = self.subscription(
+            msg_cls(), topic, lambda b, i, a=agent, cb=callback, t=topic: (
+                self._rx(t, i), cb(a, b)), q, raw=True)
         if payload.with_pose:
-            self.subscription(PoseStamped, f"/{agent}/shared_pose",
-                              lambda b, a=agent: self._on_pose(a, b), q, raw=True)
+            pt = f"/{agent}/shared_pose"
+            self._subs[pt] = self.subscription(
+                PoseStamped, pt, lambda b, i, a=agent, t=pt: (self._rx(t, i), self._on_pose(a, b)),
+                q, raw=True)
             from v2x_ahd_ros.security.attest import ATTEST_SUFFIX
 
             self.subscription(self._feature_class(), f"/{agent}/{ATTEST_SUFFIX}",
                               lambda b, a=agent: self._on_attestation(a, b), q, raw=True)
+
+    def _rx(self, topic: str, info: dict[str, Any]) -> None:
+        # One publisher per topic: a jump in its sequence numbers is messages lost before we
+        # took them (a reliable keep-last history overwritten while this node was busy).
+        seq = info.get("publication_sequence_number")
+        sub = self._subs.get(topic)
+        if seq is None or sub is None or sub.get_publisher_count() != 1:
+            self._last_seq.pop(topic, None)
+            return
+        last = self._last_seq.get(topic)
+        self._last_seq[topic] = int(seq)
+        if last is not None and seq > last + 1:
+            self.diag.drops["dds_lost"] += int(seq - last - 1)
+            self.diag.log("dds_lost", f"dropped (dds_lost): {seq - last - 1} message(s) on "
+                                      f"{topic} never reached the node")
 
     @guarded
     def _discover(self) -> None:
@@ -181,10 +207,21 @@ class FusionNode(ManagedNode):
         for name, _types in self.get_topic_names_and_types():
             m = _NAME.match(name)
             if m and m.group(2) == suffix and m.group(1) not in self._subscribed:
+                # A bounded number of subscriptions: topics invented by a flood of fake agents
+                # must not grow this node without limit (each refused topic counted once).
+                if len(self._subscribed) >= self.values.max_discovered_topics:
+                    if name not in self._refused:
+                        if len(self._refused) < 4096:        # the memo is bounded too
+                            self._refused.add(name)
+                        self.diag.drop("discovery_cap", f"not subscribing {name}: already "
+                                                        f"{len(self._subscribed)} agents "
+                                                        "(max_discovered_topics)")
+                    continue
                 self.get_logger().info(f"discovered agent '{m.group(1)}' ({name})")
                 self._subscribe(m.group(1))
 
     def _decode(self, raw: bytes, cls: type, agent: str, what: str) -> Any | None:
+        self.diag.count("received")         # every raw message, decodable or not
         try:
             return deserialize_message(raw, cls)
         except Exception as exc:  # noqa: BLE001 - rclpy raises several types for bad CDR
@@ -215,7 +252,7 @@ class FusionNode(ManagedNode):
     def _on_dets(self, agent: str, raw: bytes) -> None:
         if self.inactive_input():
             return
-        from v2x_ahd_ros.bag.detections import detections_to_boxes
+        from v2x_ahd_ros.convert.detections import detections_to_boxes
 
         msg = self._decode(raw, self._det_classes[0], agent, "detections")
         if msg is None:
@@ -229,7 +266,7 @@ class FusionNode(ManagedNode):
     def _on_points(self, agent: str, raw: bytes) -> None:
         if self.inactive_input():
             return
-        from v2x_ahd_ros.pointcloud import PointCloudError, cloud_to_xyzi
+        from v2x_ahd_ros.convert.pointcloud import PointCloudError, cloud_to_xyzi
 
         msg = self._decode(raw, PointCloud2, agent, "shared cloud")
         if msg is None:
@@ -275,7 +312,7 @@ class FusionNode(ManagedNode):
 
     # -- outputs -------------------------------------------------------------------------------
     def _publish(self, outputs: list[FusionOutput]) -> None:
-        from v2x_ahd_ros.bag.detections import fill_detection_array
+        from v2x_ahd_ros.convert.detections import fill_detection_array
 
         arr_cls, det_cls, hyp_cls = self._det_classes
         for o in outputs:

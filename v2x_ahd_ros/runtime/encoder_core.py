@@ -16,11 +16,13 @@ from __future__ import annotations
 
 import bisect
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from v2x_ahd_ros.convert.stamps import NS_PER_S
 from v2x_ahd_ros.features import FeatureError, FeatureSpec
 from v2x_ahd_ros.geometry import is_rigid_transform
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
@@ -28,7 +30,7 @@ from v2x_ahd_ros.strategy import AgentSweep, Strategy, get_strategy
 
 __all__ = ["EncoderCore", "EncoderOutput", "EncoderParams", "PoseBuffer", "subsample"]
 
-NS = 1_000_000_000
+NS = NS_PER_S
 
 
 @dataclass
@@ -47,6 +49,14 @@ class EncoderParams:
     # Clouds waiting for a pose, at most. The wait is measured on the node clock, which may not
     # advance (use_sim_time without /clock): the cap keeps memory bounded even then.
     max_pending: int = 16
+    # A stamp this far behind the last sweep is a clock jump (a bag looping, a restarted
+    # simulator), not a late sweep: the state is reset and processing resumes (< 0: never).
+    clock_jump_s: float = 1.0
+    # A pose further than this from where the previous two predict (constant velocity; the
+    # bound grows with 0.5 * 15 m/s^2 * dt^2 for sparse poses) is a jump (localization failure,
+    # spoofing): the sweep of that stamp is not shared (``pose_jump``); later poses continue
+    # from the new position (a re-localization is accepted after one sweep). < 0: no check.
+    max_pose_jump_m: float = 2.0
 
     def __post_init__(self) -> None:
         get_strategy(self.mode)          # an unknown mode fails here, listing the valid ones
@@ -139,6 +149,8 @@ class EncoderCore:
         self.sequence = initial_sequence()
         self._last_stamp: int | None = None
         self._pending: list[tuple[int, np.ndarray, int]] = []   # (stamp, points, arrival ns)
+        self._jumped: deque[tuple[int, str]] = deque(maxlen=16)  # pose stamps that jumped
+        self._kin: tuple[int, np.ndarray, np.ndarray | None] | None = None
 
     # -- inputs --------------------------------------------------------------------------------
     def on_pose(self, stamp_ns: int, T_map_sensor: np.ndarray, now_ns: int) -> list[EncoderOutput]:
@@ -151,8 +163,56 @@ class EncoderCore:
             self.diag.drop("future_stamp", f"{self.p.agent_id}: pose stamp {stamp_ns} ns is "
                                            f"{(stamp_ns - now_ns) / 1e9:.3f} s in the future")
             return []
+        last = self.poses.latest_stamp
+        if last is not None and last - stamp_ns > self._jump_ns:
+            self._reset(f"pose stamp {stamp_ns} ns is {(last - stamp_ns) / 1e9:.1f} s behind "
+                        f"the last one")
+            last = None
+        self._check_jump(stamp_ns, np.asarray(T_map_sensor, np.float64)[:3, 3])
         self.poses.add(stamp_ns, np.asarray(T_map_sensor, np.float64))
         return self._drain(now_ns)
+
+    def _check_jump(self, stamp_ns: int, pos: np.ndarray) -> None:
+        kin = self._kin                        # (stamp, position, velocity or None)
+        if kin is not None and stamp_ns <= kin[0]:
+            return                             # an older or repeated pose: no kinematics
+        if kin is None or stamp_ns - kin[0] > NS or self.p.max_pose_jump_m < 0:
+            self._kin = (stamp_ns, pos, None)
+            return
+        dt = (stamp_ns - kin[0]) / NS
+        if kin[2] is not None:
+            dev = float(np.linalg.norm(pos - (kin[1] + kin[2] * dt)))
+            bound = max(self.p.max_pose_jump_m, 7.5 * dt * dt)
+            if dev > bound:
+                self._jumped.append((stamp_ns, f"pose is {dev:.1f} m from where its motion "
+                                               f"predicts (max {bound:.1f} m)"))
+                self._kin = (stamp_ns, pos, kin[2])          # re-localize, keep the velocity
+                return
+        self._kin = (stamp_ns, pos, (pos - kin[1]) / dt)
+
+    @property
+    def _jump_ns(self) -> float:
+        return self.p.clock_jump_s * NS if self.p.clock_jump_s >= 0 else float("inf")
+
+    def _reset(self, why: str) -> None:
+        """Forget stamps, poses and waiting clouds after a backwards clock jump (counted)."""
+        self.diag.count("clock_jump_back")
+        self.diag.log("clock_jump_back", f"{self.p.agent_id}: clock jumped back ({why}): "
+                                         f"state reset, {len(self._pending)} waiting cloud(s) "
+                                         "dropped")
+        for stamp, _, _ in self._pending:
+            self.diag.drop("clock_jump_back", f"{self.p.agent_id}: cloud at {stamp} ns "
+                                              "dropped by the reset")
+        self._pending = []
+        self._last_stamp = None
+        self._kin = None
+        self._jumped.clear()
+        self.poses = PoseBuffer(self.poses.size)
+
+    @property
+    def pending_count(self) -> int:
+        """Clouds waiting for their pose (the soak's ledger counts them as queued)."""
+        return len(self._pending)
 
     def on_cloud(self, points: np.ndarray, stamp_ns: int, now_ns: int,
                  frame_id: str | None = None, nonfinite_dropped: int = 0) -> list[EncoderOutput]:
@@ -165,6 +225,9 @@ class EncoderCore:
             self.diag.drop("future_stamp", f"{where} is {(stamp_ns - now_ns) / 1e9:.3f} s ahead "
                                            "of the node clock")
             return []
+        if self._last_stamp is not None and self._last_stamp - stamp_ns > self._jump_ns:
+            self._reset(f"cloud stamp {stamp_ns} ns is "
+                        f"{(self._last_stamp - stamp_ns) / 1e9:.1f} s behind the last sweep")
         if self._last_stamp is not None and stamp_ns <= self._last_stamp:
             reason = "repeated_stamp" if stamp_ns == self._last_stamp else "out_of_order"
             self.diag.drop(reason, f"{where} is not newer than the last sweep "
@@ -237,6 +300,12 @@ class EncoderCore:
                 else:
                     keep.append((stamp, pts, arrived))
                 continue
+            jump = next((why for s, why in self._jumped if abs(s - stamp) <= tol), None)
+            if jump is not None:
+                self.diag.drop("pose_jump", f"{self.p.agent_id}: cloud at stamp {stamp} ns not "
+                                            f"shared: {jump}")
+                self._last_stamp = stamp
+                continue
             res = self._process(stamp, pts, T)
             if res is not None:
                 self._last_stamp = stamp
@@ -257,6 +326,8 @@ class EncoderCore:
         except FeatureError as exc:
             self.diag.drop(exc.reason, str(exc))
             return None
+        for reason, n in timings.counts.items():     # post-processing drops (late mode)
+            self.diag.count(reason, n)
         seq, self.sequence = self.sequence, self.sequence + 1
         res = EncoderOutput(stamp_ns=stamp_ns, T_map_sensor=T, mode=self.p.mode,
                             feature=shared.feature, boxes=shared.boxes, scores=shared.scores,

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from v2x_ahd_ros.convert.stamps import NS_PER_S
 from v2x_ahd_ros.features import FeatureError, FeatureSpec, decode_feature, fields_from_msg
 from v2x_ahd_ros.geometry import inv_se3, is_rigid_transform, pose_to_matrix
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
@@ -49,7 +50,7 @@ from v2x_ahd_ros.strategy import Contribution, Strategy, get_strategy
 
 __all__ = ["Contribution", "FusionCore", "FusionOutput", "FusionParams", "PosePairer"]
 
-NS = 1_000_000_000
+NS = NS_PER_S
 
 
 @dataclass
@@ -65,6 +66,7 @@ class FusionParams:
     ego_sensor_height: float = 1.8      # early mode (the ego's cloud carries no height)
     frame_id: str = ""                  # default <ego>/lidar
     buffer_per_agent: int = 8           # unused contributions kept per agent (oldest dropped)
+    clock_jump_s: float = 1.0           # an ego stamp this far back is a clock jump: reset (<0 off)
 
     def __post_init__(self) -> None:
         get_strategy(self.mode)          # an unknown mode fails here, listing the valid ones
@@ -354,6 +356,19 @@ class FusionCore:
         # fired). A stamp ahead of the clock (inside the tolerance) is fused but never moves it.
         pending = [f.ego.stamp_ns for f in self._frames if not f.ahead]
         last = max(pending) if pending else self._order_ref
+        jump = self.p.clock_jump_s
+        if last is not None and jump >= 0 and last - c.stamp_ns > jump * NS:
+            # A looping bag or restarted simulator: start over instead of refusing every
+            # sweep until the clock catches up. Waiting frames and contributions are dropped.
+            self.diag.count("clock_jump_back")
+            self.diag.log("clock_jump_back", f"ego '{c.agent_id}' stamp {c.stamp_ns} ns is "
+                                             f"{(last - c.stamp_ns) / 1e9:.1f} s behind: state "
+                                             "reset")
+            n = len(self._frames) + sum(len(b) for b in self._buf.values())
+            if n:
+                self.diag.drops["clock_jump_back"] += n
+            self._frames, self._buf, self._used = [], {}, {}
+            self._last_ego_stamp = self._order_ref = last = None
         if last is not None and c.stamp_ns <= last or any(
                 f.ego.stamp_ns == c.stamp_ns for f in self._frames):
             same = c.stamp_ns == last or any(f.ego.stamp_ns == c.stamp_ns for f in self._frames)
@@ -447,6 +462,8 @@ class FusionCore:
         tm = Timings()
         boxes, scores = self.strategy.combine(self.runner, self.cfg, group, T_ego,
                                               self.p.ego_sensor_height, tm)
+        for reason, n in tm.counts.items():          # post-processing drops (on_ego_footprint)
+            self.diag.count(reason, n)
         stages = dict(tm.ms)
         ms = (time.perf_counter() - t0) * 1e3
         self.diag.time("compute_ms", ms)
