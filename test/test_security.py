@@ -311,6 +311,11 @@ def test_envelope_refuses_extreme_and_scaled_maps_keeps_real_ones():
     spike[0, 0, 0] = 1e4                 # a single huge value is enough
     with pytest.raises(PlausibilityError, match="beyond"):
         env.check(spike)
+    for v in (np.nan, np.inf):           # non-finite values never pass as "inside"
+        odd = real.copy()
+        odd[1, 2, 3] = v
+        with pytest.raises(PlausibilityError, match="beyond"):
+            env.check(odd)
     with pytest.raises(PlausibilityError, match="channels"):
         env.check(real[:3])
     with pytest.raises(ValueError):

@@ -7,7 +7,8 @@
   (:func:`v2x_ahd_ros.model.checkpoint.feature_envelopes`, stored in the checkpoint). A map is
   refused when any value is beyond ``hard_factor`` times the channel's largest magnitude, or when
   more than ``max_outside_frac`` of its values leave the envelope widened by ``margin`` of its
-  span. A checkpoint without envelopes gives no envelope check (the caller logs that once).
+  span; a NaN or Inf value is refused like one beyond ``hard_factor``. A checkpoint without
+  envelopes gives no envelope check (the caller logs that once).
 * Intensities: NaN/Inf intensities of a cloud are counted by :func:`nonfinite_intensities`.
 
 Every refusal raises :class:`PlausibilityError` with a ``reason`` drop-counter key.
@@ -110,7 +111,8 @@ class FeatureEnvelope:
         wlo, whi = self.lo[:, None] - self.margin * span, self.hi[:, None] + self.margin * span
         mag = np.maximum(np.abs(self.lo), np.abs(self.hi))[:, None]
         # tiny floor: a channel that was constant 0 in training must not refuse every float16 ulp
-        hard = np.abs(x) > self.hard_factor * np.maximum(mag, 1e-3)
+        # NaN compares False with every bound: count non-finite values as beyond the hard limit
+        hard = ~np.isfinite(x) | (np.abs(x) > self.hard_factor * np.maximum(mag, 1e-3))
         outside = (x < wlo) | (x > whi)
         n_hard, n_out = int(hard.sum()), int(outside.sum())
         if n_hard or n_out > self.max_outside_frac * x.size:
