@@ -33,7 +33,12 @@ from v2x_ahd_ros.security import (
     signed_bytes,
 )
 from v2x_ahd_ros.security.attest import attested_digest, fill_attestation
-from v2x_ahd_ros.security.keys import revoke, trust_path
+from v2x_ahd_ros.security.keys import (
+    public_raw,
+    read_public_file,
+    revoke,
+    trust_path,
+)
 from v2x_ahd_ros.tools import keys as keys_cli
 
 GRID = GridSpec(x_range=(-12.8, 12.8), y_range=(-6.4, 6.4), voxel=(0.8, 0.8))
@@ -200,6 +205,21 @@ def test_private_key_permissions_and_no_key_material_in_output(keydir, capsys):
     os.chmod(keydir / "junk.key", 0o600)
     with pytest.raises(KeyFileError, match="not an unencrypted PEM"):
         load_private_key(keydir / "junk.key")
+
+
+def test_public_key_file_matches_the_private_key(tmp_path):
+    generate_key(tmp_path, "rsu_3", "infrastructure")
+    agent, code, pub = read_public_file(tmp_path / "rsu_3.pub")
+    priv = load_private_key(tmp_path / "rsu_3.key")
+    assert (agent, code) == ("rsu_3", 1)
+    assert pub.public_bytes_raw() == public_raw(priv)
+    bad = tmp_path / "bad.pub"
+    bad.write_text("ed25519 00ff rsu_3 infrastructure\n")
+    with pytest.raises(KeyFileError, match="64 hex"):
+        read_public_file(bad)
+    bad.write_text("rsa 00 rsu_3\n")
+    with pytest.raises(KeyFileError, match="expected"):
+        read_public_file(bad)
 
 
 def test_keys_cli_generate_revoke_export(tmp_path, capsys):
