@@ -229,10 +229,6 @@ class V2XAHD(nn.Module):
                                   torch.as_tensor(sc, dtype=torch.float32)))
         return out
 
-    def postprocess(self, head_out: HeadOutput) -> list[Detections]:
-        """Alias of ``predict`` (the name docs/architecture.md uses)."""
-        return self.predict(head_out)
-
     # ------------------------------------------------------------------ training
     def train(self, mode: bool = True) -> V2XAHD:
         super().train(mode)
