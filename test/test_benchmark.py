@@ -157,3 +157,30 @@ def test_recipe_passes_through_to_the_simulator(tmp_path, capsys):
     rc = bench_main(["--quick", "--out", str(tmp_path / "o"), "--recipe", "no_such_recipe"])
     err = capsys.readouterr().err
     assert rc == 2 and "v2x-ahd-benchmark" in err and "recipe" in err
+
+
+def test_late_bytes_count_the_boxes_each_agent_shares():
+    """Late fusion's message size is what every agent detects on its own sweep (88 B a box),
+    not the ego's merged output (which once gave 0 bytes when the ego kept nothing)."""
+    import torch
+
+    from v2x_ahd_ros.benchmark.runner import LATE_BYTES_PER_BOX, message_bytes
+    from v2x_ahd_ros.data.dataset import collate
+    from v2x_ahd_ros.data.view import iter_samples
+    from v2x_ahd_ros.model.checkpoint import load_checkpoint
+    from v2x_ahd_ros.strategy.intermediate import encode_batch, fuse_batch
+
+    torch.set_num_threads(1)
+    model, cfg, _ = load_checkpoint(ROOT / "checkpoints/compact.pt")
+    s = next(iter_samples(SAMPLE, cfg.grid))
+    batch = collate([s])
+    n = len(s.agents)
+    with torch.no_grad():
+        own = fuse_batch(model, encode_batch(model, batch.points, n),
+                         torch.ones(n, dtype=torch.long), torch.eye(4).expand(n, 4, 4),
+                         batch.agent_types)
+        counts = [len(d.boxes) for d in own]
+        got = message_bytes(model, batch, "late")
+    assert n >= 2 and sum(counts) > 0
+    assert got == pytest.approx(np.mean(counts) * LATE_BYTES_PER_BOX)
+    assert message_bytes(model, batch, "none") == 0.0

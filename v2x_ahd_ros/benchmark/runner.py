@@ -227,20 +227,29 @@ def detect(model: Any, batch: Any, strategy: str, delay: np.ndarray) -> list[Any
                                                   torch.as_tensor(delay)))
 
 
-def message_bytes(model: Any, batch: Any, strategy: str, dets_per_agent: float) -> float:
+def message_bytes(model: Any, batch: Any, strategy: str) -> float:
     """Mean bytes of one agent's shared payload for this sample (the feature codec's real
-    encoding for intermediate fusion, dense or sparse)."""
-    from ..features import ENCODING_DENSE, ENCODING_SPARSE_COO, FeatureSpec, encode_feature
+    encoding for intermediate fusion, dense or sparse; late: the boxes each agent detects on
+    its own sweep, which is what it shares, not the ego's merged output)."""
+    import torch
 
+    from ..features import ENCODING_DENSE, ENCODING_SPARSE_COO, FeatureSpec, encode_feature
+    from ..strategy.intermediate import encode_batch, fuse_batch
+
+    n = max(1, int(batch.record_len.sum()))
     if strategy == "none":
         return 0.0
     if strategy == "early":
-        return float(len(batch.points)) / max(1, int(batch.record_len.sum())) * POINT_BYTES
+        return float(len(batch.points)) / n * POINT_BYTES
     if strategy == "late":
-        return dets_per_agent * LATE_BYTES_PER_BOX
-    from ..strategy.intermediate import encode_batch
+        dev = model.anchors.device
+        own = fuse_batch(model, encode_batch(model, batch.points, n),
+                         torch.ones(n, dtype=torch.long, device=dev),
+                         torch.eye(4, device=dev).expand(n, 4, 4),
+                         getattr(batch, "agent_types", None))
+        return float(np.mean([len(d.boxes) for d in own])) * LATE_BYTES_PER_BOX
 
-    wire = encode_batch(model, batch.points, int(batch.record_len.sum())).cpu().numpy()
+    wire = encode_batch(model, batch.points, n).cpu().numpy()
     spec = FeatureSpec.from_grid(wire.shape[1:], model.grid, model.stride, "bench",
                                  model.cfg.compression.wire_dtype)
     enc = ENCODING_SPARSE_COO if model.shares_selectively else ENCODING_DENSE
@@ -307,7 +316,7 @@ def run_eval(ev: EvalRun, ckpt: Path, data: Path, out_root: Path, max_frames: in
                                      f"{sample.scenario}:{sample.ego}@{sample.stamp_ns}"))
             n_agents.append(len(sample.agents))
             if ev.condition[0] == "clean":
-                nbytes.append(message_bytes(model, batch, ev.strategy, len(det.boxes)))
+                nbytes.append(message_bytes(model, batch, ev.strategy))
     report = evaluate(frames, (0.5, 0.7))
     res = {"id": ev.id, "train": ev.train, "method": ev.method, "backbone": ev.backbone,
            "strategy": ev.strategy, "condition": ev.condition[0], "tables": list(ev.tables),
