@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         _, sched_text = schedule(json.loads(args.measured.read_text()), 150, BUDGET_S)
     # --max-iters ends every run; the epoch count only has to be large enough.
     epochs = 1 if args.quick else 1000
-    results = run_plan(plan, data, args.out, quick=args.quick, epochs=epochs, max_iters=iters,
+    results = run_plan(plan, data, args.out, epochs=epochs, max_iters=iters,
                        threads=args.threads, device=device, max_frames=max_frames,
                        latency_samples=args.latency_samples or (2 if args.quick else 20))
     results.update({

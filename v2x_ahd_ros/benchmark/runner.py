@@ -376,7 +376,7 @@ def measure_latency(items: Sequence[tuple[str, Path, str]], data: Path, n_sample
             for n in models}
 
 
-def run_plan(plan: Plan, data: Path, out: Path, *, quick: bool, epochs: int,
+def run_plan(plan: Plan, data: Path, out: Path, *, epochs: int,
              max_iters: int | None, threads: int, device: str, max_frames: int | None,
              latency_samples: int) -> dict[str, Any]:
     trains = {}

@@ -222,7 +222,7 @@ def sensor_height_from_ground(points: np.ndarray, fallback: float) -> float:
     return float(-(edges[k] + edges[k + 1]) / 2)
 
 
-def _agents_of(scenario: Path, stats: ImportStats) -> dict[int, Path]:
+def _agents_of(scenario: Path) -> dict[int, Path]:
     out = {}
     for d in sorted(scenario.iterdir()):
         if not d.is_dir():
@@ -246,7 +246,7 @@ def import_scenario(scenario: Path, out: Path, *, frame_dt_ns: int = 50_000_000,
     from v2x_ahd_ros.bag.writer import ScenarioWriter
 
     stats = stats if stats is not None else ImportStats()
-    agents = _agents_of(scenario, stats)
+    agents = _agents_of(scenario)
     if not agents:
         raise ValueError(f"{scenario}: no agent folders (integer-named subfolders)")
     # frame number -> agent id -> (pcd, yaml)
