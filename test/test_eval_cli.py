@@ -117,6 +117,7 @@ def test_bad_frame_id_and_missing_gt_are_reported(tmp_path, capsys):
     assert main(["--detections-bag", str(bag)]) == 2
     err = capsys.readouterr().err
     assert "/cav_0/detections" in err and f"stamp {STAMPS[0]}" in err and "cav_9/lidar" in err
+    assert "expected one of" in err and "'map'" in err and "'cav_0/lidar'" in err
 
     bag2 = tmp_path / "missing_gt"
     _write_bag(bag2, skip_gt_at=1)

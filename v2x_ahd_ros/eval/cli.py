@@ -104,9 +104,11 @@ def detection_bag_frames(path: str | Path, egos: Sequence[str] | None,
         else:
             ego = det_topics[m.topic]
             frame_id = str(msg.header.frame_id)
-            if frame_id not in (sensor_frame(ego), agents[ego].frame_id, "map"):
+            frames = (sensor_frame(ego), agents[ego].frame_id, "map")
+            if frame_id not in frames:
                 raise EvalInputError(f"{m.file}: topic {m.topic} stamp {stamp}: detections in "
-                                     f"frame {frame_id!r}, expected {agents[ego].frame_id!r}")
+                                     f"frame {frame_id!r}, expected one of "
+                                     f"{sorted(set(frames))}")
             dets.append((ego, stamp, (frame_id, detections_to_boxes(msg))))
     if not dets:
         raise EvalInputError(f"{path}: no detection messages on {sorted(det_topics)}")
