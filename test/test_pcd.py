@@ -204,6 +204,17 @@ def test_binary_compressed_column_major(tmp_path: Path) -> None:
         read_pcd(p)
 
 
+def test_lzf_back_references_near_and_far() -> None:
+    # literal "abcdef"; copy 5 from distance 6 (no overlap); copy 9 from distance 3 (overlap,
+    # period 3); copy 12 (long form) from distance 1; literal "Z"
+    stream = (bytes([5]) + b"abcdef" + bytes([(5 - 2) << 5, 5]) + bytes([(7 << 5), 9 - 9, 2])
+              + bytes([7 << 5, 12 - 9, 0]) + bytes([0]) + b"Z")
+    want = b"abcdef" + b"abcde" + b"cdecdecde" + b"e" * 12 + b"Z"
+    assert lzf_decompress(stream, len(want)) == want
+    with pytest.raises(ValueError, match="outside the output"):
+        lzf_decompress(bytes([0]) + b"a" + bytes([1 << 5, 5]), 4)      # distance 6 from 1 byte
+
+
 def test_field_errors_are_named(tmp_path: Path) -> None:
     p = tmp_path / "z.pcd"
     p.write_bytes(_head("x y z", "4 4 4", "F F F", "1 0 1", 1, "binary") + bytes(8))

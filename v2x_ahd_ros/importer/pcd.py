@@ -227,10 +227,12 @@ def lzf_decompress(src: bytes, out_len: int) -> bytes:
                 ln += 2
                 if ref < 0 or o + ln > out_len:
                     raise ValueError("back reference outside the output")
-                for _ in range(ln):             # byte-wise: the source may overlap the output
-                    out[o] = out[ref]
-                    o += 1
-                    ref += 1
+                d = o - ref
+                if d >= ln:                     # source wholly before the output: one slice
+                    out[o:o + ln] = out[ref:ref + ln]
+                else:                           # overlapping: out[ref:o] repeats with period d
+                    out[o:o + ln] = (out[ref:o] * (ln // d + 1))[:ln]
+                o += ln
     except IndexError as e:
         raise ValueError("stream ends inside a token") from e
     if o != out_len:
