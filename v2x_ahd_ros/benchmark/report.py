@@ -125,7 +125,8 @@ def write_report(results: dict[str, Any], md_path: Path, json_path: Path,
             "Test-time parameters count only what runs at inference (early fusion: the teacher "
             "encoder and head; none/late: encoder and head). Bytes per message: the feature "
             "codec's payload (where2comm: its sparse encoding), late: "
-            "88 B per box, early: 16 B per point. CPU latency: one frame, every agent encoded "
+            "88 B per box each agent detects on its own sweep (what it shares), early: 16 B "
+            "per point of an agent's cloud. CPU latency: one frame, every agent encoded "
             "+ fused, batch 1, one thread, median over the test samples with the methods taking "
             "turns on each sample (wall ms, process CPU ms in brackets).", "",
             *table2(results), "",
