@@ -87,3 +87,20 @@ def test_shipped_checkpoint_envelopes_pass_real_held_out_maps():
         check.check(m)
     with pytest.raises(PlausibilityError):
         check.check(maps[0] * 1000.0)
+
+
+def test_add_envelopes_rewrites_a_checkpoint_and_keeps_its_weights(tmp_path):
+    import shutil
+
+    from v2x_ahd_ros.model.checkpoint import add_envelopes
+
+    torch.set_num_threads(1)
+    ck = tmp_path / "c.pt"
+    shutil.copy(ROOT / "checkpoints" / "compact.pt", ck)
+    env = add_envelopes(ck, (p for p in [TRAIN_BAG]), max_samples=2)     # any iterable
+    _, cfg, info = load_checkpoint(ck)
+    assert info["envelopes"] == env and env["samples"] == 2
+    assert env["channels"] == len(env["min"]) == len(env["max"]) > 0
+    assert all(lo <= hi for lo, hi in zip(env["min"], env["max"], strict=True))
+    assert info["model_id"] == load_checkpoint(ROOT / "checkpoints" / "compact.pt")[2]["model_id"]
+    FeatureEnvelope.from_dict(env)                  # the receivers' format

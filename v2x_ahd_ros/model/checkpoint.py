@@ -159,14 +159,15 @@ def add_envelopes(path: str | Path, bag_paths: Iterable[str | Path], max_samples
     from v2x_ahd_ros.data.dataset import CoopDataset, collate
 
     path = Path(path)
+    bags = [str(p) for p in bag_paths]      # a list: the error below names them
     blob = read_checkpoint(path)
     model, cfg, _ = load_checkpoint(path)
-    ds = CoopDataset([str(p) for p in bag_paths], cfg.grid, comm_range=cfg.data.comm_range,
+    ds = CoopDataset(bags, cfg.grid, comm_range=cfg.data.comm_range,
                      max_agents=cfg.data.max_agents, egos=cfg.data.ego_agents)
     idx = sorted({int(i) for i in torch.linspace(0, len(ds) - 1, min(max_samples, len(ds)))})
     env = feature_envelopes(model, (collate([ds[i]]) for i in idx))
     if env is None:
-        raise ValueError(f"no usable sample in {list(bag_paths)}")
+        raise ValueError(f"no usable sample in {bags}")
     blob["envelopes"] = env
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(blob, tmp)
