@@ -228,12 +228,12 @@ def detect(model: Any, batch: Any, strategy: str, delay: np.ndarray) -> list[Any
 
 
 def message_bytes(model: Any, batch: Any, strategy: str) -> float:
-    """Mean bytes of one agent's shared payload for this sample (the feature codec's real
-    encoding for intermediate fusion, dense or sparse; late: the boxes each agent detects on
-    its own sweep, which is what it shares, not the ego's merged output)."""
+    """Mean bytes of one agent's shared payload for this sample (intermediate: the feature
+    codec's smallest encoding, as the nodes send it; late: the boxes each agent detects on its
+    own sweep, which is what it shares, not the ego's merged output)."""
     import torch
 
-    from ..features import ENCODING_DENSE, ENCODING_SPARSE_COO, FeatureSpec, encode_feature
+    from ..features import ENCODING_AUTO, FeatureSpec, encode_feature
     from ..strategy.intermediate import encode_batch, fuse_batch
 
     n = max(1, int(batch.record_len.sum()))
@@ -252,10 +252,9 @@ def message_bytes(model: Any, batch: Any, strategy: str) -> float:
     wire = encode_batch(model, batch.points, n).cpu().numpy()
     spec = FeatureSpec.from_grid(wire.shape[1:], model.grid, model.stride, "bench",
                                  model.cfg.compression.wire_dtype)
-    enc = ENCODING_SPARSE_COO if model.shares_selectively else ENCODING_DENSE
     sizes = [len(encode_feature(w, spec, agent_id="a", agent_type=0, stamp_ns=0,
                                 frame_id="a/lidar", T_map_sensor=np.eye(4), sensor_height=1.8,
-                                sequence=0, encoding=enc)["payload"]) for w in wire]
+                                sequence=0, encoding=ENCODING_AUTO)["payload"]) for w in wire]
     return float(np.mean(sizes))
 
 
