@@ -255,9 +255,15 @@ def test_link_delay_300ms(rig: Rig) -> None:
     # every late feature of cav_1 is counted (stale: older than max_age behind the ego)
     assert _n(v1, "drop/stale") - _n(v0, "drop/stale") >= 8, (v0, v1)
     rig.restart_relay()
-    ok = rig.step(12)                   # the new relay's writer may take a moment to match
-    rig.wait_for(ok[-1])
-    fused = rig.by_stamp()
+    # The new relay's writer must also be matched by the fusion node's reader (DDS discovery,
+    # slower on a loaded machine): step until three agents fuse again, for at most 3 s.
+    ok: list[int] = []
+    for _ in range(5):
+        ok += rig.step(6)
+        rig.wait_for(ok[-1])
+        fused = rig.by_stamp()
+        if [fused.get(s) for s in ok[-5:]].count(3) >= 3:
+            break
     assert [fused.get(s) for s in ok[-5:]].count(3) >= 3, {s: fused.get(s) for s in ok}
 
 

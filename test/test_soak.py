@@ -40,5 +40,9 @@ def test_soak_60s(tmp_path: Path) -> None:
     for proc, series in res.rss_mb.items():
         after = [v for t, v in series if t >= 30.0]
         assert len(after) >= 5, (proc, series)
-        # 30 s after warm-up: a leak of 1 MB/min would be 0.5 MB; allow allocator noise.
-        assert max(after) - after[0] < 16.0, (proc, after)
+        # 30 s after warm-up: a leak of 1 MB/min would be 0.5 MB. Single samples jump by
+        # ~10 MB while large clouds wait in the bounded queue (rsu_0), so compare the medians of
+        # the first and last third: a climb shows there, a transient queue does not.
+        k = max(1, len(after) // 3)
+        early, late = sorted(after[:k])[k // 2], sorted(after[-k:])[k // 2]
+        assert late - early < 16.0, (proc, after)
