@@ -89,6 +89,9 @@
     max_pose_jump_m: 2.0
     # worker poll that expires clouds still waiting for a pose [0.001..3600]
     poll_period_s: 0.05
+    # s; the worker returns freed heap memory to the OS this often (glibc malloc_trim; bounds
+    # resident memory under large clouds; 0: never) [0..3600]
+    malloc_trim_period_s: 10.0
     # /diagnostics period [0.001..3600]
     diagnostics_period_s: 1.0
     # warning throttle: one warning per drop reason per period [0..3600]

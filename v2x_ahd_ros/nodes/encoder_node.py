@@ -177,7 +177,8 @@ class EncoderNode(ManagedNode):
         # also polls the core every poll_period_s.
         self.worker = CoreWorker(self._on_poll, self.diag.drop,
                                  poll_period_s=v.poll_period_s,
-                                 max_clouds=v.max_queued_clouds, name=f"{agent} core")
+                                 max_clouds=v.max_queued_clouds,
+                                 trim_period_s=v.malloc_trim_period_s, name=f"{agent} core")
         self.timer(v.diagnostics_period_s, self._on_diag)
         dev, mid = (runner.device, runner.model_id) if runner else ("none", "-")
         pose = (f"tf {v.world_frame} -> {self.params.frame_id}" if v.pose_source == "tf"

@@ -172,6 +172,10 @@ class EncoderNodeParams:
                                         range=(-1.0, 1e6))
     poll_period_s: float = param(0.05, "worker poll that expires clouds still waiting for a "
                                        "pose", range=_PERIOD)
+    malloc_trim_period_s: float = param(10.0, "s; the worker returns freed heap memory to the "
+                                               "OS this often (glibc `malloc_trim`; bounds "
+                                               "resident memory under large clouds; 0: never)",
+                                        range=(0.0, 3600.0))
     diagnostics_period_s: float = param(1.0, "`/diagnostics` period", range=_PERIOD)
     warn_period_s: float = param(2.0, "warning throttle: one warning per drop reason per period",
                                  range=(0.0, 3600.0))

@@ -8,16 +8,49 @@ cloud that needs it, as before), plus ``poll`` every ``poll_period_s``. Only clo
 (``max_clouds`` waiting): when full, the oldest waiting cloud is dropped and counted
 (``queue_overflow``), so the newest sweep is always the one kept. Everything else (poses) is
 bounded by ``max_items``.
+
+Every ``trim_period_s`` (0: never) the worker asks glibc to hand freed memory back to the OS
+(``malloc_trim(0)``, also inside the worker thread's own arena). Why: the clouds (MB each, a
+different size every sweep) are allocated on the executor thread and freed on either thread;
+glibc then keeps the freed pages of both arenas, and a node fed faster than it encodes (most
+clouds dropped as ``queue_overflow``) grew its resident memory steadily in the soak.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import functools
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 
-__all__ = ["CoreWorker"]
+__all__ = ["CoreWorker", "release_free_memory"]
+
+
+@functools.lru_cache(maxsize=1)
+def _malloc_trim() -> Callable[[int], int] | None:
+    name = ctypes.util.find_library("c")
+    try:
+        fn = ctypes.CDLL(name).malloc_trim if name else None
+    except (OSError, AttributeError):     # not glibc (musl, macOS): nothing to trim
+        return None
+    if fn is not None:
+        fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
+    return fn
+
+
+def release_free_memory() -> bool:
+    """glibc ``malloc_trim(0)``: return free heap pages of every arena to the OS.
+
+    False where the C library has no ``malloc_trim``.
+    """
+    fn = _malloc_trim()
+    if fn is None:
+        return False
+    fn(0)
+    return True
 
 
 class CoreWorker:
@@ -25,9 +58,11 @@ class CoreWorker:
 
     def __init__(self, poll: Callable[[], None], drop: Callable[[str, str], None], *,
                  poll_period_s: float = 0.05, max_clouds: int = 4, max_items: int = 1024,
-                 name: str = "core worker") -> None:
+                 trim_period_s: float = 0.0, name: str = "core worker") -> None:
         self._poll, self._drop = poll, drop
         self._period = float(poll_period_s)
+        self._trim_period = float(trim_period_s)
+        self.trims = 0
         self._max_clouds, self._max_items = int(max_clouds), int(max_items)
         self._q: deque[tuple[bool, str, Callable[[], None]]] = deque()
         self._clouds = 0
@@ -67,6 +102,7 @@ class CoreWorker:
 
     def _run(self) -> None:
         next_poll = time.monotonic() + self._period
+        next_trim = time.monotonic() + self._trim_period
         while True:
             with self._cv:
                 while not self._q and not self._stop:
@@ -86,6 +122,10 @@ class CoreWorker:
                 if time.monotonic() >= next_poll:
                     next_poll = time.monotonic() + self._period
                     self._poll()
+                if self._trim_period > 0 and time.monotonic() >= next_trim:
+                    next_trim = time.monotonic() + self._trim_period
+                    if release_free_memory():
+                        self.trims += 1
             except Exception as exc:  # noqa: BLE001 - the worker must survive any single input
                 self._drop("internal_error", f"{item[1] if item else 'poll'}: "
                                              f"{type(exc).__name__}: {exc}")
