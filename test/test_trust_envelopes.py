@@ -36,18 +36,9 @@ def _maps(model, cfg, bag, n=4):
 
 def test_trainer_records_envelopes_that_refuse_extreme_maps(tmp_path, capsys):
     torch.set_num_threads(1)
-    cfg_path = tmp_path / "tiny.yaml"
-    cfg_path.write_text(f"""base: {ROOT / 'config/compact.yaml'}
-name: tiny
-grid: {{x_range: [-12.8, 12.8], y_range: [-6.4, 6.4], voxel: [0.4, 0.4]}}
-pillars: {{pfn_channels: 8, max_pillars: 4000}}
-student: {{stage_channels: [8, 8, 16, 16], dense_channels: 16, neck_channels: 24}}
-teacher: {{stage_channels: [8, 8, 16, 16], dense_channels: 16, neck_channels: 24}}
-compression: {{ratio: 4}}
-fusion: {{dim: 16}}
-data: {{ego_agents: first}}
-train: {{batch_size: 2, num_workers: 0, log_every: 1}}
-""")
+    from test_train import tiny_yaml  # the suite's tiny config (its validation cap is unused here)
+
+    cfg_path = tiny_yaml(tmp_path)
     out = tmp_path / "run"
     assert train_main(["--config", str(cfg_path), "--data", str(TRAIN_BAG), "--out", str(out),
                        "--max-iters", "1", "--no-progress", "--device", "cpu"]) == 0
