@@ -75,6 +75,8 @@ def test_round_trip_through_plain_dict():
     ("compression:\n  ratio: 7\n", "compression.ratio"),
     ("student:\n  backbone: resnet\n", "student.backbone"),
     ("train:\n  teacher_mode: frozen\n", "train.teacher_checkpoint"),
+    ('train:\n  teacher_mode: "off"\n', "train.teacher_mode"),      # paper.yaml distills
+    ("loss:\n  lambda_kd: 0\ntrain:\n  teacher_mode: off\n", 'quote it, "off"'),
     ("student:\n  stage_layers: [1, 1]\n", "student.stage_layers"),
 ])
 def test_bad_config_names_the_key(tmp_path, yaml_text, key):

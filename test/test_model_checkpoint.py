@@ -66,6 +66,33 @@ def test_stripped_checkpoint_has_no_teacher(tmp_path):
         assert torch.equal(a, b), k
 
 
+def test_teacher_off_checkpoint_has_no_teacher_and_early_fusion_says_why(tmp_path):
+    import dataclasses
+    import warnings
+    from pathlib import Path
+
+    from v2x_ahd_ros.model.inference import predict_samples
+
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, lambda_kd=0.0),
+                              train=dataclasses.replace(cfg.train, teacher_mode="off"))
+    save_checkpoint(tmp_path / "off.pt", V2XAHD(cfg), cfg)
+    sd = torch.load(tmp_path / "off.pt", weights_only=True)["state_dict"]
+    assert sd and not any(k.startswith("teacher") for k in sd)
+    model, cfg2, _ = load_checkpoint(tmp_path / "off.pt")
+    assert cfg2.train.teacher_mode == "off" and not model.has_teacher
+    sample = random_sample(np.random.default_rng(1), 2, (10, 5))
+    assert len(list(predict_samples(model, [sample], "intermediate"))) == 1
+    with pytest.raises(RuntimeError, match="without its teacher.*teacher_mode 'off'"):
+        list(predict_samples(model, [sample], "early"))
+    # A checkpoint written before teacher_mode "off" existed still loads with its teacher.
+    with warnings.catch_warnings():         # its stored config has since-dropped fusion keys
+        warnings.simplefilter("ignore", UserWarning)
+        shipped, _, _ = load_checkpoint(Path(__file__).resolve().parents[1]
+                                        / "checkpoints/compact.pt")
+    assert shipped.has_teacher and shipped.cfg.train.teacher_mode == "joint"
+
+
 def test_bad_checkpoint_files(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.pt"):
         load_checkpoint(tmp_path / "nope.pt")

@@ -168,6 +168,35 @@ def test_frozen_teacher_gets_no_gradient_joint_teacher_does(tmp_path):
         assert torch.equal(v, before[k]), k
 
 
+def test_teacher_off_builds_and_runs_no_teacher():
+    """train.teacher_mode "off": no teacher module, no teacher loss, the step is the student's
+    alone (the same student loss as a model with the teacher and the same student weights)."""
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, lambda_kd=0.0))
+    off_cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, teacher_mode="off"))
+    joint, off = V2XAHD(cfg), V2XAHD(off_cfg)
+    assert joint.has_teacher and not off.has_teacher and not hasattr(off, "teacher")
+    assert V2XAHD(off_cfg, with_teacher=True).has_teacher        # an explicit choice wins
+    n = sum(p.numel() for p in off.parameters())
+    assert n == sum(p.numel() for p in joint.parameters()) - sum(
+        p.numel() for m in (joint.teacher, joint.teacher_head) for p in m.parameters())
+    assert parameter_report(off)["train_time"] == parameter_report(off)["test_time"] == n
+    off.load_state_dict({k: v for k, v in joint.state_dict().items()
+                         if not k.startswith("teacher")})
+    rng = np.random.default_rng(3)
+    batch = collate([random_sample(rng, 2, (10, 5)), random_sample(rng, 1, (10, 5))])
+    out_j, out_o = joint.train().forward_train(batch), off.train().forward_train(batch)
+    assert "teacher_det" in out_j.losses and not any(k.startswith("teacher") for k in out_o.losses)
+    assert torch.allclose(out_o.losses["student_det"], out_j.losses["student_det"])
+    assert torch.allclose(out_o.total, cfg.loss.lambda_det * out_o.losses["student_det"])
+    assert float(out_o.losses["kd"]) == 0.0
+    out_o.total.backward()
+    assert all(p.grad is not None for p in off.student.parameters())
+    with pytest.raises(RuntimeError, match="teacher_mode 'off'.*early.yaml"):
+        detect_batch(off.eval(), batch, "early")
+
+
 def test_parameter_report(capsys):
     model = V2XAHD(tiny_config())
     rep = parameter_report(model)

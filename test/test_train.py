@@ -215,6 +215,26 @@ def test_compact_config_trains_from_the_sample_bag(tmp_path, capsys):
     capsys.readouterr()
 
 
+def test_teacher_off_trains_and_saves_no_teacher(tmp_path, capsys):
+    """train.teacher_mode "off" (the methods without KD): the trainer's model and checkpoint
+    have no teacher, and resuming it with a teacher config names the setting."""
+    out = tmp_path / "off"
+    args = ["--config", str(tiny_yaml(tmp_path)), "--data", str(TRAIN_BAG), "--out", str(out),
+            "--no-progress", "--device", "cpu", "--set", "loss.lambda_kd=0"]
+    assert train_main(args + ["--max-iters", "1", "--set", 'train.teacher_mode="off"']) == 0
+    sd = torch.load(out / "last.pt", weights_only=True)["state_dict"]
+    assert not any(k.startswith("teacher") for k in sd)
+    model, cfg, info = load_checkpoint(out / "last.pt")
+    assert not model.has_teacher and cfg.train.teacher_mode == "off"
+    train = info["metrics"]["last_epoch"]["train"]
+    assert "teacher_det" not in train and train["kd"] == 0.0 and train["student_det"] > 0
+    cfg_joint = load_config(tiny_yaml(tmp_path), {"loss.lambda_kd": 0.0})
+    with pytest.raises(ValueError, match="has no teacher weights.*teacher_mode is 'joint'"):
+        Trainer(cfg_joint, [TRAIN_BAG], None, tmp_path / "o", device="cpu", progress=False,
+                resume=out / "last.pt")
+    capsys.readouterr()
+
+
 def test_cli_rejects_bad_config_with_key(tmp_path, capsys):
     bad = tiny_yaml(tmp_path, "loss:\n  kd_region: nowhere\n")
     rc = train_main(["--config", str(bad), "--data", str(TRAIN_BAG), "--out", str(tmp_path / "o")])

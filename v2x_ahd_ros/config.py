@@ -313,7 +313,10 @@ class TrainConfig:
     lr_step_epochs: int = 20
     lr_gamma: float = 0.1
     weight_decay: float = 0.0
-    teacher_mode: str = "joint"     # "joint" | "frozen"
+    # "joint": the teacher trains with the student; "frozen": loaded from teacher_checkpoint;
+    # "off": no teacher is built or run (a method without distillation and not early fusion,
+    # whose detector the teacher is: the step then costs the student alone).
+    teacher_mode: str = "joint"     # "joint" | "frozen" | "off"
     seed: int = 0
     num_workers: int = 0
     augment_flip: bool = True
@@ -334,7 +337,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _positive(self, ("epochs", "batch_size", "lr", "lr_step_epochs", "val_every", "log_every"))
-        _choice(self, "teacher_mode", ("joint", "frozen"))
+        _choice(self, "teacher_mode", ("joint", "frozen", "off"))
         _choice(self, "val_protocol", ("opencood", "v2"))
         if not 0.0 < self.lr_gamma <= 1.0:
             raise ConfigError(f"lr_gamma: must lie in (0, 1], got {self.lr_gamma}")
@@ -408,6 +411,10 @@ class Config:
         if self.train.teacher_mode == "frozen" and not self.train.teacher_checkpoint:
             raise ConfigError(
                 "train.teacher_checkpoint: teacher_mode 'frozen' needs a checkpoint path")
+        if self.train.teacher_mode == "off" and self.loss.lambda_kd > 0:
+            raise ConfigError(
+                f"train.teacher_mode: 'off' builds no teacher, but loss.lambda_kd is "
+                f"{self.loss.lambda_kd:g} (distillation needs it): use 'joint' or lambda_kd 0")
 
     @property
     def feature_hw(self) -> tuple[int, int]:
@@ -474,7 +481,10 @@ def _coerce(value: Any, annotation: Any, key: str) -> Any:
         return float(value)
     if annotation is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
+            # YAML 1.1 reads unquoted off/on/no/yes as booleans (train.teacher_mode: off).
+            hint = ' (an unquoted off/on/no/yes is a boolean in YAML: quote it, "off")' \
+                if isinstance(value, bool) else ""
+            raise ConfigError(f"{key}: expected a string, got {value!r}{hint}")
         return value
     return value
 

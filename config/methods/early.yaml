@@ -4,3 +4,5 @@ base: ../compact.yaml
 name: early
 fusion: {method: max}
 loss: {lambda_kd: 0.0}
+# The teacher is this method's detector: it is built and trained (never teacher_mode off).
+train: {teacher_mode: joint}

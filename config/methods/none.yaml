@@ -4,4 +4,6 @@ base: ../compact.yaml
 name: none
 fusion: {method: max}
 loss: {lambda_kd: 0.0}
+# No KD and not early fusion: nothing needs the teacher, so none is built or trained.
+train: {teacher_mode: "off"}
 data: {max_agents: 1}

@@ -3,3 +3,5 @@ base: ../compact.yaml
 name: v2vnet
 fusion: {method: v2vnet, hidden: 32, rounds: 2}
 loss: {lambda_kd: 0.0}
+# No KD and not early fusion: nothing needs the teacher, so none is built or trained.
+train: {teacher_mode: "off"}

@@ -4,3 +4,5 @@ base: ../compact.yaml
 name: where2comm
 fusion: {method: where2comm, threshold: 0.01, top_k_ratio: 0.3}
 loss: {lambda_kd: 0.0}
+# No KD and not early fusion: nothing needs the teacher, so none is built or trained.
+train: {teacher_mode: "off"}

@@ -133,7 +133,8 @@ def build_plan(quick: bool = False, paper: bool = False) -> Plan:
     # Table 4: baseline (PointPillar + max, no KD), + Spare Pillar, + AHD, + MSA.
     ablation = [("baseline", "fcooper_pointpillar", {}),
                 ("+spare_pillar", "fcooper", {}),
-                ("+ahd", "fcooper", {"loss.lambda_kd": 1.0}),
+                # fcooper.yaml builds no teacher (teacher_mode off); distillation needs one.
+                ("+ahd", "fcooper", {"loss.lambda_kd": 1.0, "train.teacher_mode": "joint"}),
                 ("+msa", "v2xahd", {})]
     for step, stem, extra in ablation:
         tid = train("ablation_ahd_max" if step == "+ahd" else stem, stem, extra)

@@ -9,6 +9,7 @@ Run-time stages (declared here, executed only by :func:`model.stages.run_stages`
 Training (``forward_train``): the student sees every agent's own cloud, the teacher the
 early-fused cloud of each ego; L = lambda_det * (L_det student + L_det teacher) + lambda_kd * L_KD,
 with L_KD between the teacher's neck feature and the ego's own (uncompressed) student feature.
+With ``train.teacher_mode`` "off" there is no teacher: L = lambda_det * L_det student.
 """
 
 from __future__ import annotations
@@ -51,9 +52,10 @@ class TrainOutput:
 
 
 class V2XAHD(nn.Module):
-    """Built from a Config alone. ``with_teacher=False`` builds the test-time model only."""
+    """Built from a Config alone. ``with_teacher=False`` builds the test-time model only;
+    None (the default) builds the teacher unless ``cfg.train.teacher_mode`` is "off"."""
 
-    def __init__(self, cfg: Config, with_teacher: bool = True) -> None:
+    def __init__(self, cfg: Config, with_teacher: bool | None = None) -> None:
         super().__init__()
         self.cfg = cfg
         self.grid = cfg.grid
@@ -67,7 +69,9 @@ class V2XAHD(nn.Module):
         self.fusion = build_fusion(cfg.fusion, channels)
         n_anchors = cfg.anchors.num_anchors
         self.head = AnchorHead(self.fusion.out_channels, n_anchors, cfg.head)
-        self.has_teacher = with_teacher
+        if with_teacher is None:
+            with_teacher = cfg.train.teacher_mode != "off"
+        self.has_teacher = bool(with_teacher)
         if with_teacher:
             self.teacher = build_encoder(cfg.teacher, cfg.pillars, cfg.grid)
             t_stride, t_ch = int(self.teacher.stride), int(self.teacher.out_channels)
@@ -161,9 +165,19 @@ class V2XAHD(nn.Module):
                                 lambda h: self.predict(h, ego_vehicle[0], stats)))
         return stages
 
+    def require_teacher(self, what: str = "detect_early") -> None:
+        """Raise RuntimeError saying why there is no teacher (early fusion's detector)."""
+        if self.has_teacher:
+            return
+        why = ("its config has train.teacher_mode 'off': it was trained without a teacher; "
+               "early fusion needs a model trained with teacher_mode 'joint', e.g. "
+               "config/methods/early.yaml" if self.cfg.train.teacher_mode == "off" else
+               "a test-time (stripped) checkpoint; use the training checkpoint")
+        raise RuntimeError(f"{what}: this model was built/loaded without its teacher (the "
+                           f"early-fusion detector has no weights here): {why}")
+
     def _early_encoder(self, pts_bsz: tuple[Tensor, int]) -> Tensor:
-        if not self.has_teacher:
-            raise RuntimeError("detect_early: this model was built/loaded without its teacher")
+        self.require_teacher()
         pts, bsz = pts_bsz
         return self.teacher(pts.to(self.anchors.device), bsz).feature
 
@@ -180,7 +194,8 @@ class V2XAHD(nn.Module):
         return stages
 
     def _no_head(self, x: Tensor) -> HeadOutput:  # pragma: no cover - guarded by the encoder
-        raise RuntimeError("detect_early: this model was built/loaded without its teacher")
+        self.require_teacher()
+        raise AssertionError("unreachable")
 
     # Conveniences over the stages (same executor, no timings).
     def encode(self, points: Tensor, n_agents: int) -> Tensor:

@@ -335,6 +335,12 @@ class Trainer:
         if not state:
             raise ValueError(
                 f"--resume {path}: checkpoint has no train_state (a stripped checkpoint?)")
+        stored = any(k.startswith("teacher.") for k in blob["state_dict"])
+        if stored != unwrap(self.model).has_teacher:
+            raise ValueError(
+                f"--resume {path}: the checkpoint {'has' if stored else 'has no'} teacher "
+                f"weights but train.teacher_mode is {self.cfg.train.teacher_mode!r}; resume "
+                f"with the teacher_mode it was trained with")
         unwrap(self.model).load_state_dict(blob["state_dict"])
         self.optim.load_state_dict(state["optimizer"])
         self.sched.load_state_dict(state["scheduler"])
