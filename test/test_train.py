@@ -265,3 +265,108 @@ def test_ddp_two_processes_on_cpu(tmp_path):
     assert info["metrics"]["world_size"] == 2
     # Each rank saw its own half: rank 0's counter covers 2 iterations x batch 2.
     assert summary["skipped"]["samples_seen"] == 4
+
+
+# -- simulated latency (train.latency_ms, data/latency.py) -----------------------------------
+def _latency_sets(latency_ms):
+    from v2x_ahd_ros.data.dataset import CoopDataset
+    from v2x_ahd_ros.data.latency import LatencySim
+
+    off = CoopDataset([TRAIN_BAG], GRID, egos="first")
+    on = CoopDataset(off.index, GRID, egos="first", latency=LatencySim(latency_ms, seed=1))
+    return off, on
+
+
+def test_latency_takes_the_other_agents_from_earlier_frames():
+    from v2x_ahd_ros.bag.reader import BagReader
+    from v2x_ahd_ros.geometry import inv_se3
+
+    off, on = _latency_sets((100.0, 100.0))                 # exactly one frame late
+    reader = BagReader(TRAIN_BAG)
+    infos = sorted(reader.scan(), key=lambda fi: fi.stamp_ns)
+    assert len(infos) == len(off) == 15
+    first, later = on[0], on[5]
+    assert first.time_delay is not None and not first.time_delay.any()    # clamped at start
+    a, b = off[5], later
+    assert b.agents == a.agents and len(b.agents) >= 2
+    prev = reader.frame_at(infos[4].stamp_ns, infos[4].log_range)
+    now = reader.frame_at(infos[5].stamp_ns, infos[5].log_range)
+    shift = np.float32(1.8 - GRID.ref_sensor_height)
+    np.testing.assert_array_equal(b.clouds[0], a.clouds[0])                 # the ego: now
+    np.testing.assert_array_equal(b.gt_boxes, a.gt_boxes)                   # GT: now
+    for k, n in enumerate(b.agents[1:], start=1):
+        want = prev.clouds[n].copy()
+        want[:, 2] += shift
+        np.testing.assert_array_equal(b.clouds[k], want)                    # the earlier sweep
+        assert not np.array_equal(b.clouds[k], a.clouds[k])
+        np.testing.assert_allclose(b.T_ego_agent[k],
+                                   inv_se3(now.poses[b.ego]) @ prev.poses[n], atol=1e-9)
+    np.testing.assert_allclose(b.time_delay, [0.0] + [0.1] * (len(b.agents) - 1), atol=1e-6)
+    batch = CountingCollate(SkipCounter())([on[4], on[5]])[2]
+    assert batch.time_delay is not None and batch.time_delay.shape == (int(batch.record_len.sum()),)
+    assert float(batch.time_delay.max()) > 0 and float(batch.time_delay[0]) == 0.0
+
+
+def test_latency_draw_is_per_agent_whole_frames_and_reproducible():
+    _, on = _latency_sets((0.0, 200.0))
+    delays = np.concatenate([on[i].time_delay for i in range(2, 15)])
+    frames = set(np.rint(delays / 0.1).astype(int).tolist())
+    np.testing.assert_allclose(delays, np.rint(delays / 0.1) * 0.1, atol=1e-6)   # whole frames
+    assert frames == {0, 1, 2}                                             # 0-200 ms
+    assert any(len(set(on[i].time_delay[1:].tolist())) > 1 for i in range(2, 15))  # per agent
+    again = np.concatenate([on[i].time_delay for i in range(2, 15)])
+    np.testing.assert_array_equal(delays, again)                           # same epoch
+    on.latency.set_epoch(1)
+    assert not np.array_equal(delays, np.concatenate([on[i].time_delay for i in range(2, 15)]))
+
+
+def test_trainer_draws_latency_for_training_only(tmp_path):
+    cfg = load_config(tiny_yaml(tmp_path), {"train.latency_ms": [0, 200]})
+    tr = Trainer(cfg, [TRAIN_BAG], [VAL_BAG], tmp_path / "o", device="cpu", progress=False)
+    assert tr.train_set.latency is tr.latency and tr.latency.active
+    assert tr.val_set.dataset.latency is None                      # evaluated as recorded
+    tr.epoch = 2
+    tr.begin_epoch()
+    assert tr.latency.epoch == 2
+    assert Trainer(load_config(tiny_yaml(tmp_path)), [TRAIN_BAG], None, tmp_path / "p",
+                   device="cpu", progress=False).train_set.latency is None
+
+
+def test_latency_off_is_todays_sample_bit_for_bit():
+    from v2x_ahd_ros.data.dataset import collate
+
+    off, zero = _latency_sets((0.0, 0.0))
+    assert zero.latency is None
+    for i in (0, 7):
+        a, b = off[i], zero[i]
+        assert a.time_delay is None and b.time_delay is None
+        for name in ("clouds", "T_ego_agent", "fused", "gt_boxes", "gt_ids"):
+            x, y = getattr(a, name), getattr(b, name)
+            for u, v in zip(x if name == "clouds" else [x], y if name == "clouds" else [y],
+                            strict=True):
+                assert u.dtype == v.dtype and np.array_equal(u, v), name
+    assert collate([off[3], off[4]]).time_delay is None
+    tr_cfg = load_config(ROOT / "config/compact.yaml").train
+    assert tuple(tr_cfg.latency_ms) == (0.0, 0.0)
+
+
+def test_latency_reaches_the_fusion_input_in_training():
+    import dataclasses
+
+    from test_model_detector import tiny_config
+
+    from v2x_ahd_ros.config import FusionConfig
+    from v2x_ahd_ros.data.dataset import collate
+    from v2x_ahd_ros.model.detector import V2XAHD
+
+    _, on = _latency_sets((100.0, 100.0))
+    cfg = dataclasses.replace(tiny_config(), fusion=FusionConfig.of("v2xvit", dim=16, heads=2))
+    torch.manual_seed(0)
+    model = V2XAHD(cfg).train()
+    seen = []
+    model.fusion.register_forward_pre_hook(lambda m, args: seen.append(args[0].time_delay))
+    batch = collate([on[3], on[6]])
+    model.forward_train(batch)
+    assert torch.equal(seen[-1], batch.time_delay) and float(seen[-1].max()) > 0.09
+    model.forward_train(dataclasses.replace(batch, time_delay=None))
+    assert not seen[-1].any()

@@ -325,6 +325,10 @@ class TrainConfig:
     # Label a disk around the ego before rotating and crop to the grid after (train/augment.py):
     # a large rotation then fills the grid with labelled points. False = the old grid-only crop.
     augment_full_scene: bool = False
+    # Simulated latency (data/latency.py): each non-ego agent of a training sample comes from a
+    # frame drawn uniformly in [low, high] ms earlier (whole frames), with that time delay in
+    # the fusion input. (0, 0) = off: every agent from the ego's frame, delay 0.
+    latency_ms: tuple[float, float] = (0.0, 0.0)
     amp: bool = True                # only takes effect on CUDA
     grad_clip: float = 10.0         # 0 = off
     teacher_checkpoint: str = ""    # teacher_mode "frozen": checkpoint whose teacher weights load
@@ -347,6 +351,9 @@ class TrainConfig:
         lo, hi = self.augment_scale
         if not 0 < lo <= hi:
             raise ConfigError(f"augment_scale: need 0 < low <= high, got {self.augment_scale}")
+        lo, hi = self.latency_ms
+        if not 0 <= lo <= hi:
+            raise ConfigError(f"latency_ms: need 0 <= low <= high, got {self.latency_ms}")
         for name in ("weight_decay", "grad_clip", "num_workers", "val_max_samples"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")

@@ -168,8 +168,8 @@ def with_pose_noise(sample: Any, rng: np.random.Generator, sigma_xy: float,
 def delayed_samples(bags: Sequence[Path], cfg: Any, k: int, egos: str) -> Iterator[
         tuple[Any, np.ndarray]]:
     """(CoopSample, time delays (A,) s) with every non-ego agent k sweeps late."""
-    from ..bag.reader import BagReader, SceneFrame
-    from ..data.view import build_sample, select_egos
+    from ..bag.reader import BagReader
+    from ..data.view import build_sample, delayed_frame, select_egos
 
     for path in bags:
         reader = BagReader(path)
@@ -181,11 +181,7 @@ def delayed_samples(bags: Sequence[Path], cfg: Any, k: int, egos: str) -> Iterat
             old = history[0]
             present = [a for a in frame.clouds if a in frame.poses]
             for ego in select_egos(reader.agents, present, egos):
-                clouds = {n: c for n, c in old.clouds.items() if n != ego}
-                poses = {n: p for n, p in old.poses.items() if n != ego}
-                clouds[ego], poses[ego] = frame.clouds[ego], frame.poses[ego]
-                merged = SceneFrame(frame.stamp_ns, clouds, poses, frame.gt_boxes,
-                                    frame.gt_ids, frame.gt_classes)
+                merged = delayed_frame(frame, ego, {n: old for n in {*old.clouds, *old.poses}})
                 s = build_sample(merged, reader.agents, ego, cfg.grid, cfg.data.comm_range,
                                  cfg.data.max_agents, reader.name)
                 if s is None:

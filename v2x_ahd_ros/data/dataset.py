@@ -18,9 +18,18 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from v2x_ahd_ros.bag.reader import BagReader
+from v2x_ahd_ros.bag.reader import BagReader, SceneFrame
+from v2x_ahd_ros.bag.scenes import FrameInfo
 from v2x_ahd_ros.config import GridSpec
-from v2x_ahd_ros.data.view import CoopSample, EgoSpec, FrameIndex, build_sample
+from v2x_ahd_ros.data.latency import LatencySim, frame_period_ns, source_frames
+from v2x_ahd_ros.data.view import (
+    CoopSample,
+    EgoSpec,
+    FrameIndex,
+    FrameKey,
+    build_sample,
+    delayed_frame,
+)
 
 __all__ = ["CoopBatch", "CoopDataset", "collate"]
 
@@ -43,6 +52,8 @@ class CoopBatch:
     gt_classes: list[list[str]] = field(default_factory=list)     # B x (K_b,) class names
     dontcare_boxes: list[torch.Tensor] = field(default_factory=list)  # B x (D_b, 7) float32
     ego_boxes: list[torch.Tensor] = field(default_factory=list)   # B x (0 or 1, 7) own vehicle
+    # (sum A,) float32 s, ego stamp - each agent's data stamp; None = 0 (no simulated latency)
+    time_delay: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -58,7 +69,8 @@ class CoopBatch:
             stamp_ns=self.stamp_ns, ego=self.ego, agents=self.agents,
             gt_classes=self.gt_classes,
             dontcare_boxes=[b.to(device) for b in self.dontcare_boxes],
-            ego_boxes=[b.to(device) for b in self.ego_boxes])
+            ego_boxes=[b.to(device) for b in self.ego_boxes],
+            time_delay=None if self.time_delay is None else self.time_delay.to(device))
 
 
 def _with_index(parts: Sequence[np.ndarray]) -> torch.Tensor:
@@ -95,7 +107,18 @@ def collate(samples: Sequence[CoopSample | None]) -> CoopBatch:
         ego=[s.ego for s in good], agents=[list(s.agents) for s in good],
         gt_classes=[_classes(s) for s in good],
         dontcare_boxes=[_boxes(s.dontcare_boxes) for s in good],
-        ego_boxes=[_boxes(s.ego_box) for s in good])
+        ego_boxes=[_boxes(s.ego_box) for s in good],
+        time_delay=_delays(good))
+
+
+def _delays(good: Sequence[CoopSample]) -> torch.Tensor | None:
+    """The samples' time delays, flattened like the agents; None when no sample has any."""
+    delays = [getattr(s, "time_delay", None) for s in good]
+    if all(d is None for d in delays):
+        return None
+    return torch.from_numpy(np.concatenate([
+        np.zeros(len(s.agents), np.float32) if d is None else np.asarray(d, np.float32)
+        for s, d in zip(good, delays, strict=True)]))
 
 
 def _classes(s: CoopSample) -> list[str]:
@@ -117,13 +140,16 @@ class CoopDataset(Dataset):
     ``label_radius`` > 0 labels boxes centred within that radius of the ego too (rotation
     augmentation crops to the grid after rotating; ``train.augment.label_radius``);
     ``keep_ego_box=False`` drops the ego's own vehicle from the GT (data/view.py).
+    ``latency`` (a :class:`~v2x_ahd_ros.data.latency.LatencySim`, training only): every non-ego
+    agent's cloud and pose from an earlier frame, with its time delay in the sample.
     """
 
     def __init__(self, index: FrameIndex | Sequence[str | Path] | str | Path, grid: GridSpec,
                  comm_range: float = 70.0, max_agents: int = 5, egos: EgoSpec = "vehicles",
                  transform: Callable[[CoopSample], CoopSample] | None = None,
                  max_open: int = 4, min_box_points: int = 0,
-                 label_radius: float = 0.0, keep_ego_box: bool = True) -> None:
+                 label_radius: float = 0.0, keep_ego_box: bool = True,
+                 latency: LatencySim | None = None) -> None:
         self.index = index if isinstance(index, FrameIndex) else FrameIndex.build(index, egos)
         self.grid = grid
         self.comm_range = float(comm_range)
@@ -133,7 +159,10 @@ class CoopDataset(Dataset):
         self.min_box_points = int(min_box_points)
         self.label_radius = float(label_radius)     # see build_sample / train/augment.py
         self.keep_ego_box = bool(keep_ego_box)      # see data/view.py
+        self.latency = latency if latency is not None and latency.active else None
         self._readers: OrderedDict[str, BagReader] = OrderedDict()
+        # bag -> (frames sorted by stamp, stamp -> position, frame period ns), for latency
+        self._scans: dict[str, tuple[list[FrameInfo], dict[int, int], float]] = {}
 
     def __len__(self) -> int:
         return len(self.index)
@@ -154,15 +183,51 @@ class CoopDataset(Dataset):
         reader = self._reader(key.bag)
         frame = reader.frame_at(key.stamp_ns, key.log_range)
         sample = None
+        stamps: dict[str, int] | None = None
+        if frame is not None and self.latency is not None:
+            frame, stamps = self._delayed(reader, key, frame)
         if frame is not None:
             sample = build_sample(frame, reader.agents, key.ego, self.grid, self.comm_range,
                                   self.max_agents, reader.name, self.min_box_points,
                                   self.label_radius, self.keep_ego_box)
+        if sample is not None and stamps is not None:
+            sample.time_delay = np.array([(sample.stamp_ns - stamps.get(n, sample.stamp_ns))
+                                          * 1e-9 for n in sample.agents], np.float32)
         if sample is None:
             log.warning("%s: stamp %d ego %s: frame unreadable now (it was indexed); item %d "
                         "yields None (collate drops it)", key.bag, key.stamp_ns, key.ego, i)
             return None
         return self.transform(sample) if self.transform is not None else sample
+
+    def _scan(self, bag: str, reader: BagReader) -> tuple[list[FrameInfo], dict[int, int], float]:
+        if bag not in self._scans:
+            infos = sorted(reader.scan(), key=lambda fi: fi.stamp_ns)
+            self._scans[bag] = (infos, {fi.stamp_ns: i for i, fi in enumerate(infos)},
+                                frame_period_ns(infos))
+        return self._scans[bag]
+
+    def _delayed(self, reader: BagReader, key: FrameKey, frame: SceneFrame
+                 ) -> tuple[SceneFrame, dict[str, int]]:
+        """The frame with every other agent's data from its earlier frame (data/latency.py),
+        and the stamp each agent's data has."""
+        assert self.latency is not None
+        infos, pos, period = self._scan(key.bag, reader)
+        i = pos.get(int(frame.stamp_ns))
+        others = [n for n in frame.clouds if n in frame.poses and n != key.ego]
+        if i is None or not others:
+            return frame, {}
+        rng = self.latency.rng_for(reader.name, frame.stamp_ns, key.ego)
+        src = source_frames(infos, i, self.latency.frames_back(rng, others, period))
+        read = {i: frame}
+        for j in sorted(set(src.values()) - {i}):       # each earlier frame read once
+            read[j] = reader.frame_at(infos[j].stamp_ns, infos[j].log_range)
+        sources = {}
+        for n, j in src.items():
+            f = read[j]
+            # An unreadable earlier frame (or one missing this agent): its current data.
+            sources[n] = f if f is not None and n in f.clouds and n in f.poses else frame
+        return (delayed_frame(frame, key.ego, sources),
+                {n: int(f.stamp_ns) for n, f in sources.items()})
 
     def __getstate__(self) -> dict[str, Any]:
         # DataLoader workers get a fresh reader cache (readers hold per-process state).

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,7 +41,7 @@ from v2x_ahd_ros.geometry import inv_se3, points_in_boxes, transform_boxes
 from v2x_ahd_ros.model.ego_footprint import ego_box_index
 
 __all__ = ["NON_VEHICLE_CLASSES", "CoopSample", "EgoSpec", "FrameIndex", "FrameKey",
-           "build_sample", "ego_box_index", "iter_samples", "select_egos"]
+           "build_sample", "delayed_frame", "ego_box_index", "iter_samples", "select_egos"]
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +70,9 @@ class CoopSample:
     # GT covers the grid and, when > 0, every box centred within this radius of the ego (set
     # for rotation augmentation, which crops to the grid only after rotating; see augment.py)
     label_radius: float = 0.0
+    # (A,) float32 s, ego stamp - stamp of each agent's data (0 for the ego): set when the
+    # agents' clouds come from earlier frames (simulated latency, data/latency.py); None = 0
+    time_delay: np.ndarray | None = None
 
 
 def select_egos(agents: Sequence[AgentInfo], present: Iterable[str], egos: EgoSpec) -> list[str]:
@@ -92,6 +95,20 @@ def select_egos(agents: Sequence[AgentInfo], present: Iterable[str], egos: EgoSp
         raise ValueError(
             f"egos must be 'vehicles', 'all', 'first' or a list of agent names, got {egos!r}")
     return [n for n in egos if n in present]
+
+
+def delayed_frame(frame: SceneFrame, ego: str, sources: Mapping[str, SceneFrame]) -> SceneFrame:
+    """``frame`` as the ego receives it late: the ego's cloud, pose and the GT from ``frame``,
+    every other agent's cloud and pose from its entry of ``sources`` (the earlier frame its
+    data is from); an agent without an entry is not heard. The stamp stays the ego's."""
+    clouds = {n: f.clouds[n] for n, f in sources.items() if n != ego and n in f.clouds}
+    poses = {n: f.poses[n] for n, f in sources.items() if n != ego and n in f.poses}
+    if ego in frame.clouds:
+        clouds[ego] = frame.clouds[ego]
+    if ego in frame.poses:
+        poses[ego] = frame.poses[ego]
+    return SceneFrame(frame.stamp_ns, clouds, poses, frame.gt_boxes, frame.gt_ids,
+                      frame.gt_classes)
 
 
 def build_sample(frame: SceneFrame, agents: Sequence[AgentInfo], ego: str, grid: GridSpec,

@@ -279,7 +279,7 @@ class V2XAHD(nn.Module):
         # Round-trip through the wire dtype so training sees the quantization the message applies.
         wire = wire + (wire.to(wire_dtype(cfg.compression)).to(wire.dtype) - wire).detach()
         agent_types = getattr(batch, "agent_types", None)
-        # Training has no latency (time_delay 0) unless a simulator adds it to the batch.
+        # Time delays: None (0) unless train.latency_ms took the others from earlier frames.
         inp = self.fusion_input(EgoInput(wire, record_len, batch.T_ego_agent, agent_types,
                                          getattr(batch, "time_delay", None)),
                                 self.compressor.decompress(wire))

@@ -34,6 +34,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler, Sampler, Subset
 
 from ..config import Config
+from ..data.latency import LatencySim
 from ..model.checkpoint import (
     feature_envelopes,
     load_checkpoint,
@@ -154,9 +155,11 @@ def unwrap(model: torch.nn.Module) -> V2XAHD:
     return model.module if hasattr(model, "module") else model  # type: ignore[return-value]
 
 
-def make_dataset(cfg: Config, paths: Sequence[str | Path], transform: Any = None) -> Any:
+def make_dataset(cfg: Config, paths: Sequence[str | Path], transform: Any = None,
+                 latency: Any = None) -> Any:
     """Dataset of ``cfg.data``'s egos; with an augmenting ``transform``, GT labelled over the
-    region the augmentation can rotate into the grid (``augment.label_radius``)."""
+    region the augmentation can rotate into the grid (``augment.label_radius``); with a
+    ``latency`` (data/latency.py LatencySim) the other agents' data from earlier frames."""
     from ..data.dataset import CoopDataset
     from .augment import label_radius
 
@@ -167,7 +170,7 @@ def make_dataset(cfg: Config, paths: Sequence[str | Path], transform: Any = None
     return CoopDataset(bags, cfg.grid, comm_range=cfg.data.comm_range,
                        max_agents=cfg.data.max_agents, egos=cfg.data.ego_agents,
                        transform=transform, label_radius=radius,
-                       keep_ego_box=cfg.data.keep_ego_box)
+                       keep_ego_box=cfg.data.keep_ego_box, latency=latency)
 
 
 def expand_bags(paths: Sequence[str | Path]) -> list[str]:
@@ -267,7 +270,9 @@ class Trainer:
         seed_everything(tc.seed + self.rank)
 
         self.augmenter = Augmenter(tc, self.cfg.grid, seed=tc.seed)
-        self.train_set = make_dataset(self.cfg, train_paths, transform=self.augmenter)
+        self.latency = LatencySim(tc.latency_ms, seed=tc.seed)     # validation: none
+        self.train_set = make_dataset(self.cfg, train_paths, transform=self.augmenter,
+                                      latency=self.latency)
         self.val_set = None
         if val_paths:
             self.val_set = make_dataset(self.cfg, val_paths)   # GT as evaluated: no label disk
@@ -448,6 +453,7 @@ class Trainer:
         """
         self.sampler.set_epoch(self.epoch, self.epoch_samples_done)
         self.augmenter.set_epoch(self.epoch)
+        self.latency.set_epoch(self.epoch)
 
     def run(self) -> TrainResult:
         from tqdm import tqdm

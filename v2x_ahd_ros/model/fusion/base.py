@@ -8,7 +8,8 @@ flattened, ego first within each sample):
     T_ego_agent  (sum A, 4, 4)     float32  agent -> ego of its sample (identity for the ego)
     agent_types  (sum A,)          int64    0 vehicle, 1 infrastructure (AgentInfo.agent_type)
     time_delay   (sum A,)          float32  s, ego stamp - agent feature stamp (0 for the ego;
-                                            from the message stamps live, 0 in training)
+                                            from the message stamps live; in training 0,
+                                            or the simulated latency, train.latency_ms)
     grid, stride                            GridSpec of every agent and the feature map's stride
     returns      (B, out_channels, H, W)    the fused map of each ego (a Tensor, or a
                                             :class:`FusionOutput` carrying auxiliary losses)
