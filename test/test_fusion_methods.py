@@ -216,12 +216,12 @@ def test_where2comm_threshold_budget_and_message_bytes():
         m.confidence.weight.normal_()
         m.confidence.bias.zero_()
     feat = torch.randn(2, C, H, W).relu()
-    sel, shared = m.agent_select(feat)
+    shared = m.agent_select(feat)
+    sel = feat * shared
     conf = m.confidence_map(feat)
     assert shared.shape == (2, 1, H, W) and shared.dtype == torch.bool
     assert bool((conf[shared] > 0.5).all())                          # threshold holds
     assert int(shared[0].sum()) <= math.ceil(0.1 * H * W)            # budget holds
-    assert float(sel[~shared.expand_as(sel)].abs().max()) == 0.0     # unshared cells are zero
     # The codec's sparse payload is exactly what sparse_message_bytes says (fp16 wire).
     spec = FeatureSpec.from_grid((C, H, W), GRID, STRIDE, "m")
     fields = encode_feature(sel[0].numpy() + 1e-3 * shared[0].numpy(), spec, agent_id="a",
@@ -232,7 +232,81 @@ def test_where2comm_threshold_budget_and_message_bytes():
     assert len(fields["payload"]) < spec.nbytes_dense / 5
     # No budget, threshold 0: everything is shared.
     full = build_fusion(FusionConfig.of("where2comm", threshold=0.0), C)
-    assert bool(full.agent_select(feat)[1].all())
+    assert bool(full.agent_select(feat).all())
+
+
+def test_where2comm_ego_keeps_its_whole_map_collaborators_are_selected():
+    """The paper's rule: only what the collaborators send is sparsified; the ego fuses its own
+    map whole (training, the offline strategies and the staged model alike)."""
+    import dataclasses
+
+    from test_model_detector import random_sample, tiny_config
+
+    from v2x_ahd_ros.data.dataset import collate
+    from v2x_ahd_ros.model.detector import V2XAHD
+    from v2x_ahd_ros.model.stages import run_stages
+    from v2x_ahd_ros.strategy.intermediate import encode_batch
+
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, fusion=FusionConfig.of("where2comm", threshold=0.5))
+    torch.manual_seed(0)
+    model = V2XAHD(cfg).eval()
+    with torch.no_grad():
+        model.fusion.confidence.weight.normal_()          # some cells above 0.5, some below
+        model.fusion.confidence.bias.zero_()
+    rng = np.random.default_rng(0)
+    batch = collate([random_sample(rng, 3, (10.0, 5.0)), random_sample(rng, 2, (10.0, 5.0))])
+    rl = batch.record_len
+    ego = model.ego_rows(rl)
+    assert ego.tolist() == [True, False, False, True, False]
+    n = int(rl.sum())
+    with torch.no_grad():
+        whole = run_stages(model.agent_stages(n)[:3], batch.points)     # before "select"
+        st = run_stages(model.agent_stages(n, ego), batch.points)
+        low = model.fusion.confidence_map(whole.feature) <= 0.5          # (n, 1, H, W)
+    assert bool(low[~ego].any()) and bool(low[ego].any())
+    assert torch.equal(st.wire[ego], whole.wire[ego])                   # the egos: untouched
+    assert bool(st.shared[ego].all())
+    others = st.wire[~ego]
+    assert float(others[low[~ego].expand_as(others)].abs().max()) == 0.0   # low cells zeroed
+    assert torch.equal(others[~low[~ego].expand_as(others)],
+                       whole.wire[~ego][~low[~ego].expand_as(others)])
+    # The offline strategy and training use the same rule.
+    with torch.no_grad():
+        assert torch.equal(encode_batch(model, batch.points, n, ego)[ego],
+                           whole.wire[ego].half().float())
+    # Live: an encoder sends the selected cells to the others and its whole map to its own ego
+    # (on /<agent>/feature_own, which the ego's fusion node reads instead of /<agent>/feature).
+    from v2x_ahd_ros.runtime.model_runner import ModelRunner
+    from v2x_ahd_ros.strategy import get_strategy
+
+    runner = ModelRunner(model.eval(), cfg, device="cpu")
+    cloud = batch.points[batch.points[:, 0] == 1][:, 1:].numpy()
+    shared, own_map = runner.encode_both(cloud, cfg.grid.ref_sensor_height)
+    assert own_map is not None and np.array_equal(
+        own_map, runner.encode(cloud, cfg.grid.ref_sensor_height, own=True))
+    assert np.array_equal(shared, runner.encode(cloud, cfg.grid.ref_sensor_height))
+    sent = shared != 0
+    assert (own_map != 0).sum() > sent.sum() > 0 and np.array_equal(shared[sent], own_map[sent])
+    assert get_strategy("intermediate").own_topic("cav_0", model) == "/cav_0/feature_own"
+    assert get_strategy("none").own_topic("cav_0", model) is None      # it sends its whole map
+    seen = []
+    select = model._select
+
+    def spy(st, own=None):
+        out = select(st, own)
+        seen.append((st.wire.detach(), out.wire.detach(), own))
+        return out
+
+    model._select = spy
+    model.train().forward_train(batch)
+    before, after, own = seen[-1]
+    assert torch.equal(own, ego) and torch.equal(after[ego], before[ego])
+    assert not torch.equal(after[~ego], before[~ego])
+    plain = V2XAHD(tiny_config())
+    assert get_strategy("intermediate").own_topic("cav_0", plain) is None
+    assert ModelRunner(plain.eval(), plain.cfg, device="cpu").encode_both(
+        cloud, cfg.grid.ref_sensor_height)[1] is None
 
 
 @pytest.mark.parametrize("name", METHODS)

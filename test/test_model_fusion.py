@@ -201,7 +201,7 @@ def hooked_method():
         def agent_select(self, feature):
             shared = torch.zeros_like(feature[:, :1], dtype=torch.bool)
             shared[..., feature.shape[-1] // 2:] = True          # the front half only
-            return feature * shared, shared
+            return shared
 
         def forward(self, inp):
             x, mask = self.warp_and_regroup(inp)

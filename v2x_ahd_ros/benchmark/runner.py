@@ -217,7 +217,7 @@ def detect(model: Any, batch: Any, strategy: str, delay: np.ndarray) -> list[Any
     from ..strategy.intermediate import encode_batch
 
     rl = batch.record_len
-    wire = encode_batch(model, batch.points, int(rl.sum()))
+    wire = encode_batch(model, batch.points, int(rl.sum()), model.ego_rows(rl))
     return run_stages(model.ego_stages(), EgoInput(wire, rl, batch.T_ego_agent,
                                                   batch.agent_types,
                                                   torch.as_tensor(delay)))
@@ -230,7 +230,7 @@ def message_bytes(model: Any, batch: Any, strategy: str) -> float:
     import torch
 
     from ..features import ENCODING_AUTO, FeatureSpec, encode_feature
-    from ..strategy.intermediate import encode_batch, fuse_batch
+    from ..strategy.intermediate import all_own, encode_batch, fuse_batch
 
     n = max(1, int(batch.record_len.sum()))
     if strategy == "none":
@@ -239,12 +239,13 @@ def message_bytes(model: Any, batch: Any, strategy: str) -> float:
         return float(len(batch.points)) / n * POINT_BYTES
     if strategy == "late":
         dev = model.anchors.device
-        own = fuse_batch(model, encode_batch(model, batch.points, n),
+        own = fuse_batch(model, encode_batch(model, batch.points, n, all_own(n, dev)),
                          torch.ones(n, dtype=torch.long, device=dev),
                          torch.eye(4, device=dev).expand(n, 4, 4),
                          getattr(batch, "agent_types", None))
         return float(np.mean([len(d.boxes) for d in own])) * LATE_BYTES_PER_BOX
 
+    # What each agent sends the others (the cells it shares; its own ego reads it whole).
     wire = encode_batch(model, batch.points, n).cpu().numpy()
     spec = FeatureSpec.from_grid(wire.shape[1:], model.grid, model.stride, "bench",
                                  model.cfg.compression.wire_dtype)

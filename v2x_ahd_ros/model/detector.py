@@ -2,6 +2,7 @@
 
 Run-time stages (declared here, executed only by :func:`model.stages.run_stages`):
     agent_stages(n)  pillars -> encoder -> compress [-> select]   points -> AgentState (wire)
+                     (``select``: the cells an agent shares; its own map, as the ego, stays whole)
     ego_stages()     decode -> warp -> fuse -> head -> postprocess EgoInput -> [Detections]
                      (``warp`` is part of ``fuse`` for a method that overrides ``forward``)
     early_stages(b)  early_encoder -> early_head -> postprocess   fused points -> [Detections]
@@ -107,19 +108,33 @@ class V2XAHD(nn.Module):
     def _compress(self, feature: Tensor) -> AgentState:
         return AgentState(feature=feature, wire=self.compressor.compress(feature))
 
-    def _select(self, st: AgentState) -> AgentState:
-        """The fusion method's agent-side choice of shared cells; unshared wire cells are 0."""
-        _, shared = self.fusion.agent_select(st.feature)
-        shared = shared.to(torch.bool)
+    def _select(self, st: AgentState, own: Tensor | None = None) -> AgentState:
+        """The fusion method's agent-side choice of shared cells; unshared wire cells are 0.
+
+        ``own`` ((n,) bool): rows that are their agent's own map (the ego of their sample, a
+        single-agent detection), which keep every cell: an agent never holds back its own
+        cells from itself; only what the others receive is selected."""
+        shared = self.fusion.agent_select(st.feature).to(torch.bool)
+        if own is not None:
+            shared = shared | own.to(shared.device, torch.bool).view(-1, 1, 1, 1)
         return AgentState(st.feature, st.wire * shared.to(st.wire.dtype), shared)
 
-    def agent_stages(self, n_agents: int) -> list[Stage]:
-        """(N, 5) [agent index, x, y, z, i] height-normalized -> AgentState of n_agents."""
+    def agent_stages(self, n_agents: int, own: Tensor | None = None) -> list[Stage]:
+        """(N, 5) [agent index, x, y, z, i] height-normalized -> AgentState of n_agents
+        (``own``: (n_agents,) bool, the rows that keep their whole map, see ``_select``)."""
         stages = [Stage("pillars", lambda pts: self._pillars(pts, n_agents)),
                   Stage("encoder", self._encoder), Stage("compress", self._compress)]
         if self.shares_selectively:
-            stages.append(Stage("select", self._select))
+            stages.append(Stage("select", lambda st: self._select(st, own)))
         return stages
+
+    @staticmethod
+    def ego_rows(record_len: Tensor) -> Tensor:
+        """(sum A,) bool: True for the first agent (the ego) of each sample."""
+        rl = record_len.to(torch.long)
+        out = torch.zeros(int(rl.sum()), dtype=torch.bool, device=rl.device)
+        out[torch.cumsum(rl, 0) - rl] = True
+        return out
 
     def fusion_input(self, inp: EgoInput, feature: Tensor) -> FusionInput:
         return FusionInput.build(feature, inp.record_len, inp.T_ego_agent, self.grid,
@@ -198,9 +213,9 @@ class V2XAHD(nn.Module):
         raise AssertionError("unreachable")
 
     # Conveniences over the stages (same executor, no timings).
-    def encode(self, points: Tensor, n_agents: int) -> Tensor:
+    def encode(self, points: Tensor, n_agents: int, own: Tensor | None = None) -> Tensor:
         """(N, 5) [agent index, x, y, z, i] -> (n_agents, C/ratio, H, W) float32 wire tensor."""
-        return run_stages(self.agent_stages(n_agents), points).wire
+        return run_stages(self.agent_stages(n_agents, own), points).wire
 
     def decode_fuse_detect(self, compressed: Tensor, record_len: Tensor, T_ego_agent: Tensor,
                            agent_types: Tensor | None = None,
@@ -274,7 +289,8 @@ class V2XAHD(nn.Module):
         s_out = self.student(batch.points.to(dev), n_agents)
         state = self._compress(s_out.feature)
         if self.shares_selectively:
-            state = self._select(state)          # training sees what the agents would share
+            # Training sees what the agents would share; each ego keeps its own whole map.
+            state = self._select(state, self.ego_rows(record_len))
         wire = state.wire
         # Round-trip through the wire dtype so training sees the quantization the message applies.
         wire = wire + (wire.to(wire_dtype(cfg.compression)).to(wire.dtype) - wire).detach()

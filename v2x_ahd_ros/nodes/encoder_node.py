@@ -23,7 +23,10 @@ The core (model) runs on a worker thread behind a bounded queue (``max_queued_cl
 
 Publishes the payload of its cooperation strategy (``mode``; ``v2x_ahd_ros.strategy``):
 
-* intermediate / none: ``/<agent>/feature`` (v2x_ahd_msgs/CooperativeFeature);
+* intermediate / none: ``/<agent>/feature`` (v2x_ahd_msgs/CooperativeFeature); with a fusion
+  method that shares only some cells (Where2comm, intermediate) also ``/<agent>/feature_own``,
+  the agent's whole map, which only its own ego's fusion node reads (the ego fuses its own map
+  whole; the others receive the selected cells);
 * late: ``/<agent>/detections_local`` (vision_msgs/Detection3DArray, sensor frame) +
   ``/<agent>/shared_pose``;
 * early: ``/<agent>/shared_points`` (PointCloud2, sensor frame) + ``/<agent>/shared_pose``;
@@ -104,6 +107,7 @@ class EncoderNode(ManagedNode):
         self.worker: CoreWorker | None = None    # runs the core's calls, made at configure
         self.signer: Any = None          # security.verify.Signer, loaded at configure
         self.pub_auth: Any = None        # late/early: the signed attestations
+        self.pub_own: Any = None         # selective methods: the whole map for our own ego
         self.tf: TfBuffer | None = None
         self._tf_listener: Any = None
         self._tf_waiting: dict[int, tuple[float, str, str]] = {}   # stamp -> (since, why, text)
@@ -139,6 +143,9 @@ class EncoderNode(ManagedNode):
             "points": (PointCloud2, v.shared_points_topic, self._cloud_msg),
         }[payload.kind]
         self.pub_out = self.publisher(msg_cls, topic or payload.topic(agent), out_q)
+        # A method that shares only some cells (Where2comm): the whole map for our own ego.
+        own_topic = self.strategy.own_topic(agent, runner.model) if runner is not None else None
+        self.pub_own = (self.publisher(msg_cls, own_topic, out_q) if own_topic else None)
         self.pub_pose = None
         if payload.with_pose:
             self.pub_pose = self.publisher(PoseStamped, v.shared_pose_topic
@@ -205,7 +212,7 @@ class EncoderNode(ManagedNode):
             self.worker = None
         super().release()
         self.core = None             # the model goes with it
-        self.signer, self.pub_auth = None, None
+        self.signer, self.pub_auth, self.pub_own = None, None, None
         self.tf, self._tf_listener = None, None
         self._tf_waiting.clear()
 
@@ -360,9 +367,12 @@ class EncoderNode(ManagedNode):
         return self._det_classes
 
     def _feature_msg(self, o: EncoderOutput) -> Any:
+        return self._signed_feature(o.feature)
+
+    def _signed_feature(self, fields: dict[str, Any]) -> Any:
         from v2x_ahd_ros.features import fill_feature_msg
 
-        msg = fill_feature_msg(self._feature_cls(), o.feature)
+        msg = fill_feature_msg(self._feature_cls(), fields)
         return self.signer.sign(msg) if self.signer is not None else msg
 
     def _detections_msg(self, o: EncoderOutput) -> Any:
@@ -396,6 +406,8 @@ class EncoderNode(ManagedNode):
                     agent_type=self.params.agent_type, sequence=o.sequence,
                     T_map_sensor=o.T_map_sensor, world_frame_id=self.params.world_frame_id))
             self.pub_out.publish(msg)
+            if self.pub_own is not None and o.own_feature is not None:
+                self.pub_own.publish(self._signed_feature(o.own_feature))
             if self.pub_pose is not None:
                 ps = PoseStamped()
                 set_stamp(ps.header.stamp, o.stamp_ns)

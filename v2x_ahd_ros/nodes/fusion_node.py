@@ -5,7 +5,9 @@ whose topic ``/<agent>/<suffix>`` is discovered, checked every ``discovery_perio
 list, discovered agents outside it are counted as ``unknown_agent`` drops), the payload of the
 cooperation strategy (``mode``; ``v2x_ahd_ros.strategy``):
 
-* intermediate: ``/<agent>/feature`` (CooperativeFeature);
+* intermediate: ``/<agent>/feature`` (CooperativeFeature); the ego's own from
+  ``/<ego>/feature_own`` (its whole map) when the fusion method shares only some cells
+  (Where2comm: ``Strategy.own_topic``);
 * none: the ego's own ``/<ego>/feature`` only (nobody else is subscribed);
 * late: ``/<agent>/detections_local`` (Detection3DArray) + ``/<agent>/shared_pose``;
 * early: ``/<agent>/shared_points`` (PointCloud2) + ``/<agent>/shared_pose``.
@@ -171,6 +173,9 @@ class FusionNode(ManagedNode):
         msg_cls, callback = self._payload_sub
         # (raw, info) callbacks: ``_rx`` counts messages that never arrived (sequence gaps).
         topic = payload.topic(agent)
+        if agent == self.values.ego_id and self.core is not None:
+            topic = self.strategy.own_topic(agent, getattr(self.core.runner, "model", None)) \
+                or topic
         self._subs[topic] = self.subscription(
             msg_cls(), topic, lambda b, i, a=agent, cb=callback, t=topic: (
                 self._rx(t, i), cb(a, b)), q, raw=True)

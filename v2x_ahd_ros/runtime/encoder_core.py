@@ -72,6 +72,7 @@ class EncoderOutput:
     T_map_sensor: np.ndarray
     mode: str
     feature: dict[str, Any] | None = None        # intermediate: CooperativeFeature fields
+    own_feature: dict[str, Any] | None = None    # the whole map for its own ego (selective)
     boxes: np.ndarray | None = None              # late: (K, 7) sensor frame
     scores: np.ndarray | None = None
     points: np.ndarray | None = None             # early: (N, 4) sensor frame
@@ -330,7 +331,8 @@ class EncoderCore:
             self.diag.count(reason, n)
         seq, self.sequence = self.sequence, self.sequence + 1
         res = EncoderOutput(stamp_ns=stamp_ns, T_map_sensor=T, mode=self.p.mode,
-                            feature=shared.feature, boxes=shared.boxes, scores=shared.scores,
+                            feature=shared.feature, own_feature=shared.own_feature,
+                            boxes=shared.boxes, scores=shared.scores,
                             points=shared.points, n_points=int(pts.shape[0]), sequence=seq)
         res.processing_ms = (time.perf_counter() - t0) * 1e3
         res.stages_ms = dict(timings.ms)

@@ -8,7 +8,8 @@ milliseconds are recorded under its name (CUDA synchronized around each stage):
 
 * ``encode(points, sensor_height)`` -> the (C/ratio, H, W) float32 map the wire carries (before
   the wire cast; :func:`v2x_ahd_ros.features.encode_feature` casts it); stages ``pillars``,
-  ``encoder``, ``compress`` [, ``select``];
+  ``encoder``, ``compress`` [, ``select``]; ``own=True``: the agent's whole map (what its own
+  detection uses); ``encode_both``: both from one encoder run;
 * ``fuse_detect(maps, T_ego_agent, ego_sensor_height, agent_types=, time_delay=)`` -> boxes (K, 7)
   in the true ego sensor frame + scores (K,); stages ``decode``, ``warp``, ``fuse``, ``head``,
   ``postprocess``;
@@ -122,11 +123,26 @@ class ModelRunner:
     # -- stages --------------------------------------------------------------------------------
     @torch.inference_mode()
     def encode(self, points: np.ndarray, sensor_height: float,
-               timings: Timings | None = None) -> np.ndarray:
-        """(N, 4) sensor-frame points -> (C/ratio, H, W) float32 (before the wire cast)."""
+               timings: Timings | None = None, *, own: bool = False) -> np.ndarray:
+        """(N, 4) sensor-frame points -> (C/ratio, H, W) float32 (before the wire cast): the
+        cells the agent shares, or with ``own`` its whole map (its own detection / ego)."""
         pts = self._with_index([self._shift(points, sensor_height)])
-        state = run_stages(self.model.agent_stages(1), pts, timings, self.device)
+        rows = torch.ones(1, dtype=torch.bool, device=self.device) if own else None
+        state = run_stages(self.model.agent_stages(1, rows), pts, timings, self.device)
         return state.wire[0].float().cpu().numpy()
+
+    @torch.inference_mode()
+    def encode_both(self, points: np.ndarray, sensor_height: float,
+                    timings: Timings | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """One encoder run -> (the map the agent shares, its own whole map, or None when the
+        model shares every cell: then the two are the same)."""
+        pts = self._with_index([self._shift(points, sensor_height)])
+        stages = self.model.agent_stages(1)
+        select = [st for st in stages if st.name == "select"]
+        state = run_stages(stages[:len(stages) - len(select)], pts, timings, self.device)
+        own = state.wire[0].float().cpu().numpy() if select else None
+        state = run_stages(select, state, timings, self.device)
+        return state.wire[0].float().cpu().numpy(), own
 
     @torch.inference_mode()
     def fuse_detect(self, maps: list[np.ndarray], T_ego_agent: np.ndarray,
@@ -154,7 +170,8 @@ class ModelRunner:
                      agent_type: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """Single-agent detection on its own view (late fusion's per-agent detector); a
         roadside unit (``agent_type`` 1) has no footprint of its own to drop."""
-        m = wire_roundtrip(self.encode(points, sensor_height, timings), self.wire_dtype)
+        m = wire_roundtrip(self.encode(points, sensor_height, timings, own=True),
+                           self.wire_dtype)
         return self.fuse_detect([m], np.eye(4)[None], sensor_height, timings,
                                 agent_types=[int(agent_type)])
 

@@ -65,6 +65,9 @@ class Shared:
     boxes: np.ndarray | None = None         # (K, 7) sensor frame
     scores: np.ndarray | None = None        # (K,)
     points: np.ndarray | None = None        # (N, 4) sensor frame
+    # The agent's own whole map (fields like ``feature``) when ``feature`` holds only the cells
+    # it shares with others: sent on ``Strategy.own_topic`` for its own ego's fusion node.
+    own_feature: dict[str, Any] | None = None
 
 
 @dataclass
@@ -100,6 +103,11 @@ class Strategy:
     ego_warmup: ClassVar[tuple[str, ...]] = ()     # ... and ego side
 
     # -- live ----------------------------------------------------------------------------------
+    def own_topic(self, agent: str, model: Any) -> str | None:
+        """Topic of ``agent``'s own whole payload, which its own ego's fusion node reads
+        instead of ``payload.topic(agent)``; None: the one payload serves every receiver."""
+        return None
+
     def share(self, runner: Any, sweep: AgentSweep, spec: Any, timings: Any = None) -> Shared:
         """Agent side: one sweep -> payload (may raise features.FeatureError)."""
         raise NotImplementedError

@@ -27,11 +27,20 @@ def wire_cast(model: Any, wire: Any) -> Any:
     return wire.to(wire_dtype(model.cfg.compression)).float()
 
 
-def encode_batch(model: Any, points: Any, n_agents: int) -> Any:
-    """Agent stages of ``n_agents`` agents at once + the wire cast: what the ego receives."""
+def encode_batch(model: Any, points: Any, n_agents: int, own: Any = None) -> Any:
+    """Agent stages of ``n_agents`` agents at once + the wire cast: what the ego receives.
+    ``own`` ((n_agents,) bool; None = none): rows used by their own agent (the egos, a
+    single-agent detection), whole even where the fusion method selects the shared cells."""
     from v2x_ahd_ros.model.stages import run_stages
 
-    return wire_cast(model, run_stages(model.agent_stages(n_agents), points).wire)
+    return wire_cast(model, run_stages(model.agent_stages(n_agents, own), points).wire)
+
+
+def all_own(n: int, device: Any) -> Any:
+    """(n,) True: every row is its own agent's map (late fusion's and no fusion's detections)."""
+    import torch
+
+    return torch.ones(n, dtype=torch.bool, device=device)
 
 
 def fuse_batch(model: Any, wire: Any, record_len: Any, T_ego_agent: Any,
@@ -42,6 +51,23 @@ def fuse_batch(model: Any, wire: Any, record_len: Any, T_ego_agent: Any,
     return run_stages(model.ego_stages(), EgoInput(wire, record_len, T_ego_agent, agent_types))
 
 
+OWN_SUFFIX = "feature_own"     # an agent's whole map for its own ego (selective methods)
+
+
+def feature_fields(fmap: np.ndarray, sweep: AgentSweep, spec: Any) -> dict[str, Any]:
+    """CooperativeFeature fields of one map of ``sweep``, in its smallest encoding: a fusion
+    method that selects the shared cells (agent_select) zeroes the others (sparse cells win),
+    ReLU maps have many zero values (value bitmask wins), else dense. All decode
+    bit-identically."""
+    from v2x_ahd_ros.features import ENCODING_AUTO, encode_feature
+
+    return encode_feature(
+        fmap, spec, agent_id=sweep.agent_id, agent_type=sweep.agent_type,
+        stamp_ns=sweep.stamp_ns, frame_id=sweep.frame_id, T_map_sensor=sweep.T_map_sensor,
+        sensor_height=sweep.sensor_height, sequence=sweep.sequence,
+        world_frame_id=sweep.world_frame_id, encoding=ENCODING_AUTO)
+
+
 @register_strategy
 class IntermediateStrategy(Strategy):
     name = "intermediate"
@@ -49,19 +75,14 @@ class IntermediateStrategy(Strategy):
     agent_warmup = ("encode",)
     ego_warmup = ("fuse",)
 
-    def share(self, runner: Any, sweep: AgentSweep, spec: Any, timings: Any = None) -> Shared:
-        from v2x_ahd_ros.features import ENCODING_AUTO, encode_feature
+    def own_topic(self, agent: str, model: Any) -> str | None:
+        # A method that selects the shared cells: the ego reads its own whole map from here.
+        return f"/{agent}/{OWN_SUFFIX}" if getattr(model, "shares_selectively", False) else None
 
-        fmap = runner.encode(sweep.points, sweep.sensor_height, timings)
-        # The smallest encoding of this map: a fusion method that selects the shared cells
-        # (agent_select) zeroes the others (sparse cells win), ReLU maps have many zero values
-        # (value bitmask wins), else dense. All decode bit-identically.
-        return Shared(feature=encode_feature(
-            fmap, spec, agent_id=sweep.agent_id, agent_type=sweep.agent_type,
-            stamp_ns=sweep.stamp_ns, frame_id=sweep.frame_id, T_map_sensor=sweep.T_map_sensor,
-            sensor_height=sweep.sensor_height, sequence=sweep.sequence,
-            world_frame_id=sweep.world_frame_id,
-            encoding=ENCODING_AUTO))
+    def share(self, runner: Any, sweep: AgentSweep, spec: Any, timings: Any = None) -> Shared:
+        fmap, own = runner.encode_both(sweep.points, sweep.sensor_height, timings)
+        return Shared(feature=feature_fields(fmap, sweep, spec),
+                      own_feature=None if own is None else feature_fields(own, sweep, spec))
 
     def combine(self, runner: Any, cfg: Any, group: Sequence[Contribution], T_ego: np.ndarray,
                 ego_sensor_height: float, timings: Any = None) -> tuple[np.ndarray, np.ndarray]:
@@ -72,5 +93,5 @@ class IntermediateStrategy(Strategy):
 
     def detect_batch(self, model: Any, batch: Any) -> list[Any]:
         rl = batch.record_len.to(model.anchors.device)
-        wire = encode_batch(model, batch.points, int(rl.sum()))
+        wire = encode_batch(model, batch.points, int(rl.sum()), model.ego_rows(rl))
         return fuse_batch(model, wire, rl, batch.T_ego_agent, getattr(batch, "agent_types", None))

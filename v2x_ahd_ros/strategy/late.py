@@ -14,7 +14,7 @@ import numpy as np
 from v2x_ahd_ros.geometry import transform_boxes
 
 from .base import AgentSweep, Contribution, Payload, Shared, Strategy, register_strategy
-from .intermediate import encode_batch, fuse_batch
+from .intermediate import all_own, encode_batch, fuse_batch
 
 
 def merge_boxes(dets: Sequence[tuple[np.ndarray, np.ndarray]], T_ego_agent: np.ndarray,
@@ -72,7 +72,8 @@ class LateStrategy(Strategy):
         rl = batch.record_len.to(dev)
         n = int(rl.sum())
         types = getattr(batch, "agent_types", None)
-        per_agent = fuse_batch(model, encode_batch(model, batch.points, n),
+        # Each agent detects on its own whole map (nothing is held back from itself).
+        per_agent = fuse_batch(model, encode_batch(model, batch.points, n, all_own(n, dev)),
                                torch.ones(n, dtype=torch.long, device=dev),
                                torch.eye(4, device=dev).expand(n, 4, 4), types)
         # Offline boxes are in each agent's height-normalized frame and the view's frames share

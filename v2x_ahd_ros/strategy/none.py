@@ -8,14 +8,21 @@ from typing import Any
 
 import numpy as np
 
-from .base import Contribution, register_strategy
-from .intermediate import IntermediateStrategy, encode_batch, fuse_batch
+from .base import AgentSweep, Contribution, Shared, register_strategy
+from .intermediate import IntermediateStrategy, all_own, encode_batch, feature_fields, fuse_batch
 
 
 @register_strategy
 class NoneStrategy(IntermediateStrategy):
     name = "none"
     ego_only = True
+
+    def own_topic(self, agent: str, model: Any) -> str | None:
+        return None           # only the agent's own ego reads its feature: it is sent whole
+
+    def share(self, runner: Any, sweep: AgentSweep, spec: Any, timings: Any = None) -> Shared:
+        fmap = runner.encode(sweep.points, sweep.sensor_height, timings, own=True)
+        return Shared(feature=feature_fields(fmap, sweep, spec))
 
     def combine(self, runner: Any, cfg: Any, group: Sequence[Contribution], T_ego: np.ndarray,
                 ego_sensor_height: float, timings: Any = None) -> tuple[np.ndarray, np.ndarray]:
@@ -37,6 +44,7 @@ class NoneStrategy(IntermediateStrategy):
         pts = points[sel].clone()
         pts[:, 0] = remap[agent[sel]].to(pts.dtype)
         types = getattr(batch, "agent_types", None)
-        return fuse_batch(model, encode_batch(model, pts, bsz), torch.ones_like(rl),
+        return fuse_batch(model, encode_batch(model, pts, bsz, all_own(bsz, dev)),
+                          torch.ones_like(rl),
                           torch.eye(4, device=dev).expand(bsz, 4, 4),
                           None if types is None else types.to(dev)[start])

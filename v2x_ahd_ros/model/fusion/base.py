@@ -22,8 +22,9 @@ cells outside an agent's warped view. Real agent types and delays travel with th
 method that reads them (V2X-ViT) never sees zero-filled stand-ins for information that exists.
 
 Optional agent-side hook: a method may define ``agent_select(feature (n, C, H, W)) ->
-(feature with unshared cells zeroed, (n, 1, H, W) bool map of the shared cells)``; the staged
-model runs it on the agent side after ``compress`` (live and in training).
+(n, 1, H, W) bool map of the cells the agent shares``; the staged model runs it on the agent
+side after ``compress`` (live and in training) and zeroes the unshared wire cells of what the
+others receive; an agent's own map (the ego's, in its own fusion) keeps every cell.
 """
 
 from __future__ import annotations

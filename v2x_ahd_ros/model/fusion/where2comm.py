@@ -16,8 +16,10 @@ and absent / out-of-view cells masked.
 Simplified: the paper's confidence map is the detection head's classification map and its
 fusion runs at several scales with multi-round communication; here the generator is a 1x1 conv
 of its own, trained through the ego-side attention bias only (the binary selection passes no
-gradient), fusion is single-scale and single-round, and the ego's own map goes through the same
-selection (the agent side does not know who will be the ego).
+gradient), fusion is single-scale and single-round.
+As in the paper, the ego fuses its own map whole: only the collaborators' maps are selected
+(the detector keeps the ego rows of a batch whole; live, an encoder also sends its whole map on
+``/<agent>/feature_own``, which only its own ego's fusion node reads).
 """
 
 from __future__ import annotations
@@ -70,8 +72,8 @@ class Where2commFusion(FusionBase):
         return torch.sigmoid(self.confidence(feature))
 
     @torch.no_grad()
-    def agent_select(self, feature: Tensor) -> tuple[Tensor, Tensor]:
-        """(n, C, H, W) own features -> (features with unshared cells zeroed, shared bool map)."""
+    def agent_select(self, feature: Tensor) -> Tensor:
+        """(n, C, H, W) own features -> (n, 1, H, W) bool map of the cells the agent shares."""
         conf = self.confidence_map(feature)
         shared = conf > self.cfg.threshold
         if self.cfg.top_k_ratio > 0:
@@ -81,7 +83,7 @@ class Where2commFusion(FusionBase):
             budget = torch.zeros(n, h * w, dtype=torch.bool, device=conf.device)
             budget.scatter_(1, top, True)
             shared = shared & budget.view(n, 1, h, w)
-        return feature * shared.to(feature.dtype), shared
+        return shared
 
     def fuse(self, x: Tensor, mask: Tensor) -> Tensor:
         b, l, c, h, w = x.shape
