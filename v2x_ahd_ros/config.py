@@ -313,7 +313,10 @@ class TrainConfig:
     lr_step_epochs: int = 20
     lr_gamma: float = 0.1
     weight_decay: float = 0.0
-    teacher_mode: str = "joint"     # "joint" | "frozen"
+    # "joint": the teacher trains with the student; "frozen": loaded from teacher_checkpoint;
+    # "off": no teacher is built or run (a method without distillation and not early fusion,
+    # whose detector the teacher is: the step then costs the student alone).
+    teacher_mode: str = "joint"     # "joint" | "frozen" | "off"
     seed: int = 0
     num_workers: int = 0
     augment_flip: bool = True
@@ -322,6 +325,10 @@ class TrainConfig:
     # Label a disk around the ego before rotating and crop to the grid after (train/augment.py):
     # a large rotation then fills the grid with labelled points. False = the old grid-only crop.
     augment_full_scene: bool = False
+    # Simulated latency (data/latency.py): each non-ego agent of a training sample comes from a
+    # frame drawn uniformly in [low, high] ms earlier (whole frames), with that time delay in
+    # the fusion input. (0, 0) = off: every agent from the ego's frame, delay 0.
+    latency_ms: tuple[float, float] = (0.0, 0.0)
     amp: bool = True                # only takes effect on CUDA
     grad_clip: float = 10.0         # 0 = off
     teacher_checkpoint: str = ""    # teacher_mode "frozen": checkpoint whose teacher weights load
@@ -334,7 +341,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _positive(self, ("epochs", "batch_size", "lr", "lr_step_epochs", "val_every", "log_every"))
-        _choice(self, "teacher_mode", ("joint", "frozen"))
+        _choice(self, "teacher_mode", ("joint", "frozen", "off"))
         _choice(self, "val_protocol", ("opencood", "v2"))
         if not 0.0 < self.lr_gamma <= 1.0:
             raise ConfigError(f"lr_gamma: must lie in (0, 1], got {self.lr_gamma}")
@@ -344,6 +351,9 @@ class TrainConfig:
         lo, hi = self.augment_scale
         if not 0 < lo <= hi:
             raise ConfigError(f"augment_scale: need 0 < low <= high, got {self.augment_scale}")
+        lo, hi = self.latency_ms
+        if not 0 <= lo <= hi:
+            raise ConfigError(f"latency_ms: need 0 <= low <= high, got {self.latency_ms}")
         for name in ("weight_decay", "grad_clip", "num_workers", "val_max_samples"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
@@ -408,6 +418,10 @@ class Config:
         if self.train.teacher_mode == "frozen" and not self.train.teacher_checkpoint:
             raise ConfigError(
                 "train.teacher_checkpoint: teacher_mode 'frozen' needs a checkpoint path")
+        if self.train.teacher_mode == "off" and self.loss.lambda_kd > 0:
+            raise ConfigError(
+                f"train.teacher_mode: 'off' builds no teacher, but loss.lambda_kd is "
+                f"{self.loss.lambda_kd:g} (distillation needs it): use 'joint' or lambda_kd 0")
 
     @property
     def feature_hw(self) -> tuple[int, int]:
@@ -474,7 +488,10 @@ def _coerce(value: Any, annotation: Any, key: str) -> Any:
         return float(value)
     if annotation is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
+            # YAML 1.1 reads unquoted off/on/no/yes as booleans (train.teacher_mode: off).
+            hint = ' (an unquoted off/on/no/yes is a boolean in YAML: quote it, "off")' \
+                if isinstance(value, bool) else ""
+            raise ConfigError(f"{key}: expected a string, got {value!r}{hint}")
         return value
     return value
 

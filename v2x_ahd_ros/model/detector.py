@@ -2,6 +2,7 @@
 
 Run-time stages (declared here, executed only by :func:`model.stages.run_stages`):
     agent_stages(n)  pillars -> encoder -> compress [-> select]   points -> AgentState (wire)
+                     (``select``: the cells an agent shares; its own map, as the ego, stays whole)
     ego_stages()     decode -> warp -> fuse -> head -> postprocess EgoInput -> [Detections]
                      (``warp`` is part of ``fuse`` for a method that overrides ``forward``)
     early_stages(b)  early_encoder -> early_head -> postprocess   fused points -> [Detections]
@@ -9,6 +10,7 @@ Run-time stages (declared here, executed only by :func:`model.stages.run_stages`
 Training (``forward_train``): the student sees every agent's own cloud, the teacher the
 early-fused cloud of each ego; L = lambda_det * (L_det student + L_det teacher) + lambda_kd * L_KD,
 with L_KD between the teacher's neck feature and the ego's own (uncompressed) student feature.
+With ``train.teacher_mode`` "off" there is no teacher: L = lambda_det * L_det student.
 """
 
 from __future__ import annotations
@@ -51,9 +53,10 @@ class TrainOutput:
 
 
 class V2XAHD(nn.Module):
-    """Built from a Config alone. ``with_teacher=False`` builds the test-time model only."""
+    """Built from a Config alone. ``with_teacher=False`` builds the test-time model only;
+    None (the default) builds the teacher unless ``cfg.train.teacher_mode`` is "off"."""
 
-    def __init__(self, cfg: Config, with_teacher: bool = True) -> None:
+    def __init__(self, cfg: Config, with_teacher: bool | None = None) -> None:
         super().__init__()
         self.cfg = cfg
         self.grid = cfg.grid
@@ -67,7 +70,9 @@ class V2XAHD(nn.Module):
         self.fusion = build_fusion(cfg.fusion, channels)
         n_anchors = cfg.anchors.num_anchors
         self.head = AnchorHead(self.fusion.out_channels, n_anchors, cfg.head)
-        self.has_teacher = with_teacher
+        if with_teacher is None:
+            with_teacher = cfg.train.teacher_mode != "off"
+        self.has_teacher = bool(with_teacher)
         if with_teacher:
             self.teacher = build_encoder(cfg.teacher, cfg.pillars, cfg.grid)
             t_stride, t_ch = int(self.teacher.stride), int(self.teacher.out_channels)
@@ -103,19 +108,33 @@ class V2XAHD(nn.Module):
     def _compress(self, feature: Tensor) -> AgentState:
         return AgentState(feature=feature, wire=self.compressor.compress(feature))
 
-    def _select(self, st: AgentState) -> AgentState:
-        """The fusion method's agent-side choice of shared cells; unshared wire cells are 0."""
-        _, shared = self.fusion.agent_select(st.feature)
-        shared = shared.to(torch.bool)
+    def _select(self, st: AgentState, own: Tensor | None = None) -> AgentState:
+        """The fusion method's agent-side choice of shared cells; unshared wire cells are 0.
+
+        ``own`` ((n,) bool): rows that are their agent's own map (the ego of their sample, a
+        single-agent detection), which keep every cell: an agent never holds back its own
+        cells from itself; only what the others receive is selected."""
+        shared = self.fusion.agent_select(st.feature).to(torch.bool)
+        if own is not None:
+            shared = shared | own.to(shared.device, torch.bool).view(-1, 1, 1, 1)
         return AgentState(st.feature, st.wire * shared.to(st.wire.dtype), shared)
 
-    def agent_stages(self, n_agents: int) -> list[Stage]:
-        """(N, 5) [agent index, x, y, z, i] height-normalized -> AgentState of n_agents."""
+    def agent_stages(self, n_agents: int, own: Tensor | None = None) -> list[Stage]:
+        """(N, 5) [agent index, x, y, z, i] height-normalized -> AgentState of n_agents
+        (``own``: (n_agents,) bool, the rows that keep their whole map, see ``_select``)."""
         stages = [Stage("pillars", lambda pts: self._pillars(pts, n_agents)),
                   Stage("encoder", self._encoder), Stage("compress", self._compress)]
         if self.shares_selectively:
-            stages.append(Stage("select", self._select))
+            stages.append(Stage("select", lambda st: self._select(st, own)))
         return stages
+
+    @staticmethod
+    def ego_rows(record_len: Tensor) -> Tensor:
+        """(sum A,) bool: True for the first agent (the ego) of each sample."""
+        rl = record_len.to(torch.long)
+        out = torch.zeros(int(rl.sum()), dtype=torch.bool, device=rl.device)
+        out[torch.cumsum(rl, 0) - rl] = True
+        return out
 
     def fusion_input(self, inp: EgoInput, feature: Tensor) -> FusionInput:
         return FusionInput.build(feature, inp.record_len, inp.T_ego_agent, self.grid,
@@ -161,9 +180,19 @@ class V2XAHD(nn.Module):
                                 lambda h: self.predict(h, ego_vehicle[0], stats)))
         return stages
 
+    def require_teacher(self, what: str = "detect_early") -> None:
+        """Raise RuntimeError saying why there is no teacher (early fusion's detector)."""
+        if self.has_teacher:
+            return
+        why = ("its config has train.teacher_mode 'off': it was trained without a teacher; "
+               "early fusion needs a model trained with teacher_mode 'joint', e.g. "
+               "config/methods/early.yaml" if self.cfg.train.teacher_mode == "off" else
+               "a test-time (stripped) checkpoint; use the training checkpoint")
+        raise RuntimeError(f"{what}: this model was built/loaded without its teacher (the "
+                           f"early-fusion detector has no weights here): {why}")
+
     def _early_encoder(self, pts_bsz: tuple[Tensor, int]) -> Tensor:
-        if not self.has_teacher:
-            raise RuntimeError("detect_early: this model was built/loaded without its teacher")
+        self.require_teacher()
         pts, bsz = pts_bsz
         return self.teacher(pts.to(self.anchors.device), bsz).feature
 
@@ -180,12 +209,13 @@ class V2XAHD(nn.Module):
         return stages
 
     def _no_head(self, x: Tensor) -> HeadOutput:  # pragma: no cover - guarded by the encoder
-        raise RuntimeError("detect_early: this model was built/loaded without its teacher")
+        self.require_teacher()
+        raise AssertionError("unreachable")
 
     # Conveniences over the stages (same executor, no timings).
-    def encode(self, points: Tensor, n_agents: int) -> Tensor:
+    def encode(self, points: Tensor, n_agents: int, own: Tensor | None = None) -> Tensor:
         """(N, 5) [agent index, x, y, z, i] -> (n_agents, C/ratio, H, W) float32 wire tensor."""
-        return run_stages(self.agent_stages(n_agents), points).wire
+        return run_stages(self.agent_stages(n_agents, own), points).wire
 
     def decode_fuse_detect(self, compressed: Tensor, record_len: Tensor, T_ego_agent: Tensor,
                            agent_types: Tensor | None = None,
@@ -259,12 +289,13 @@ class V2XAHD(nn.Module):
         s_out = self.student(batch.points.to(dev), n_agents)
         state = self._compress(s_out.feature)
         if self.shares_selectively:
-            state = self._select(state)          # training sees what the agents would share
+            # Training sees what the agents would share; each ego keeps its own whole map.
+            state = self._select(state, self.ego_rows(record_len))
         wire = state.wire
         # Round-trip through the wire dtype so training sees the quantization the message applies.
         wire = wire + (wire.to(wire_dtype(cfg.compression)).to(wire.dtype) - wire).detach()
         agent_types = getattr(batch, "agent_types", None)
-        # Training has no latency (time_delay 0) unless a simulator adds it to the batch.
+        # Time delays: None (0) unless train.latency_ms took the others from earlier frames.
         inp = self.fusion_input(EgoInput(wire, record_len, batch.T_ego_agent, agent_types,
                                          getattr(batch, "time_delay", None)),
                                 self.compressor.decompress(wire))

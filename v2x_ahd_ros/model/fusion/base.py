@@ -8,7 +8,8 @@ flattened, ego first within each sample):
     T_ego_agent  (sum A, 4, 4)     float32  agent -> ego of its sample (identity for the ego)
     agent_types  (sum A,)          int64    0 vehicle, 1 infrastructure (AgentInfo.agent_type)
     time_delay   (sum A,)          float32  s, ego stamp - agent feature stamp (0 for the ego;
-                                            from the message stamps live, 0 in training)
+                                            from the message stamps live; in training 0,
+                                            or the simulated latency, train.latency_ms)
     grid, stride                            GridSpec of every agent and the feature map's stride
     returns      (B, out_channels, H, W)    the fused map of each ego (a Tensor, or a
                                             :class:`FusionOutput` carrying auxiliary losses)
@@ -21,8 +22,9 @@ cells outside an agent's warped view. Real agent types and delays travel with th
 method that reads them (V2X-ViT) never sees zero-filled stand-ins for information that exists.
 
 Optional agent-side hook: a method may define ``agent_select(feature (n, C, H, W)) ->
-(feature with unshared cells zeroed, (n, 1, H, W) bool map of the shared cells)``; the staged
-model runs it on the agent side after ``compress`` (live and in training).
+(n, 1, H, W) bool map of the cells the agent shares``; the staged model runs it on the agent
+side after ``compress`` (live and in training) and zeroes the unshared wire cells of what the
+others receive; an agent's own map (the ego's, in its own fusion) keeps every cell.
 """
 
 from __future__ import annotations
