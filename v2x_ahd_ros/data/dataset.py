@@ -147,7 +147,7 @@ class CoopDataset(Dataset):
     def __init__(self, index: FrameIndex | Sequence[str | Path] | str | Path, grid: GridSpec,
                  comm_range: float = 70.0, max_agents: int = 5, egos: EgoSpec = "vehicles",
                  transform: Callable[[CoopSample], CoopSample] | None = None,
-                 max_open: int = 4, min_box_points: int = 0,
+                 max_open: int = 64, min_box_points: int = 0,
                  label_radius: float = 0.0, keep_ego_box: bool = True,
                  latency: LatencySim | None = None) -> None:
         self.index = index if isinstance(index, FrameIndex) else FrameIndex.build(index, egos)
