@@ -192,3 +192,16 @@ def test_checkpoint_on_bags_runs_the_model_through_the_training_view(tmp_path, c
     assert d["counts"]["predictions"] == exp.n_pred > 0
     assert d["ap"]["per_frame"]["0.3"] == pytest.approx(exp.ap(0.3), abs=1e-9)
     assert d["source"]["fusion_mode"] == "intermediate"
+
+
+def test_frame_stride_keeps_every_kth_frame_with_all_its_egos():
+    from types import SimpleNamespace
+
+    from v2x_ahd_ros.eval.cli import _every_kth_frame
+
+    stream = [SimpleNamespace(scenario=scn, stamp_ns=t, ego=e)
+              for scn in ("a", "b") for t in range(5) for e in ("cav_0", "cav_1")]
+    kept = [(s.scenario, s.stamp_ns, s.ego) for s in _every_kth_frame(iter(stream), 2)]
+    assert kept == [(scn, t, e) for scn in ("a", "b") for t in (0, 2, 4)
+                    for e in ("cav_0", "cav_1")]
+    assert len(list(_every_kth_frame(iter(stream), 1))) == len(stream)

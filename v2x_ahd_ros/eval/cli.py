@@ -151,12 +151,25 @@ def detection_bag_frames(path: str | Path, egos: Sequence[str] | None,
 # -- (b) a checkpoint on bags ----------------------------------------------------------------
 
 
+def _every_kth_frame(samples: Iterator[Any], k: int) -> Iterator[Any]:
+    """Samples of every k-th frame (distinct stamp) of each scenario, in stream order."""
+    seen: dict[str, list[int]] = {}
+    for s in samples:
+        stamps = seen.setdefault(s.scenario, [])
+        if not stamps or stamps[-1] != s.stamp_ns:
+            stamps.append(s.stamp_ns)
+        if (len(stamps) - 1) % k == 0:
+            yield s
+
+
 def checkpoint_frames(checkpoint: str | Path, bags: Sequence[str | Path],
                       eval_range: Sequence[float], fusion_mode: str = "intermediate",
                       egos: Any = "vehicles", device: str = "cpu",
                       max_frames: int | None = None, *,
-                      protocol: str = "opencood") -> Iterator[FrameResult]:
-    """FrameResults of a model run through the training view on ``bags``."""
+                      protocol: str = "opencood", frame_stride: int = 1
+                      ) -> Iterator[FrameResult]:
+    """FrameResults of a model run through the training view on ``bags``; ``frame_stride`` k
+    scores every k-th frame of each bag (every ego of it), the first one included."""
     import torch
 
     from ..data.view import iter_samples
@@ -168,6 +181,10 @@ def checkpoint_frames(checkpoint: str | Path, bags: Sequence[str | Path],
     samples = iter_samples([str(b) for b in bags], cfg.grid, cfg.data.comm_range, egos,
                            cfg.data.max_agents,
                            keep_ego_box=PROTOCOLS[protocol].ego_box_is_gt)
+    if frame_stride < 1:
+        raise ValueError(f"frame_stride {frame_stride} must be >= 1")
+    if frame_stride > 1:
+        samples = _every_kth_frame(samples, frame_stride)
     # Cut the samples, not the detections: no model run for a sample that is not scored.
     samples = itertools.islice(samples, max_frames)
     for sample, det in predict_samples(model, samples, fusion_mode, device):
@@ -238,6 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ref-sensor-height", type=float, default=None,
                    help="grid reference sensor height for --detections-bag (default GridSpec's)")
     p.add_argument("--max-frames", type=int, default=None, help="stop after N samples")
+    p.add_argument("--frame-stride", type=int, default=1, metavar="K",
+                   help="with --checkpoint: score every K-th frame of each bag (default 1: all)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--strict", action="store_true", help="fail on any bad or unmatched message")
     p.add_argument("--out-json", type=Path, default=None)
@@ -262,9 +281,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise EvalInputError("--checkpoint needs --bags BAG [BAG ...]")
             frames = checkpoint_frames(args.checkpoint, args.bags, args.eval_range,
                                        args.fusion_mode, args.ego or "vehicles", args.device,
-                                       args.max_frames, protocol=args.protocol)
+                                       args.max_frames, protocol=args.protocol,
+                                       frame_stride=args.frame_stride)
             source = {"checkpoint": str(args.checkpoint), "bags": [str(b) for b in args.bags],
-                      "fusion_mode": args.fusion_mode}
+                      "fusion_mode": args.fusion_mode, "frame_stride": args.frame_stride}
         report = evaluate(frames, args.iou_thresholds, args.iou_mode,
                           corner_precision=args.corner_precision, protocol=args.protocol)
     except (EvalInputError, FileNotFoundError, ValueError) as e:
