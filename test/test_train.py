@@ -250,6 +250,44 @@ def test_cli_rejects_bad_config_with_key(tmp_path, capsys):
     assert rc == 2 and "does not exist" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_signal_saves_last_checkpoint_and_resume_continues(tmp_path, sig):
+    """A stopped run (SIGTERM of a shutdown, Ctrl-C) writes last.pt with its train state at
+    once, exits 0, and --resume continues from that iteration; a loader worker runs too."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    cfg = tiny_yaml(tmp_path, "train: {num_workers: 1}\n")
+    cmd = [sys.executable, "-m", "v2x_ahd_ros.train.cli", "--config", str(cfg),
+           "--data", str(TRAIN_BAG), "--val", str(VAL_BAG), "--out", str(out),
+           "--epochs", "50", "--no-progress", "--device", "cpu", "--threads", "1"]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 180
+    while not list((out / "tb").glob("events*")) and time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        time.sleep(0.2)
+    time.sleep(1.0)                         # a few iterations in
+    # Ctrl-C reaches the whole process group (the loader worker too); SIGTERM the main process.
+    if sig == "SIGINT":
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-3000:]
+    assert "stopping after this iteration" in err
+    _, _, info = load_checkpoint(out / "last.pt")
+    state = info["train_state"]
+    assert state["iteration"] >= 1 and "val" not in info["metrics"]["last_epoch"]
+    assert train_main(["--config", str(cfg), "--data", str(TRAIN_BAG), "--out", str(out),
+                       "--epochs", "50", "--no-progress", "--device", "cpu",
+                       "--max-iters", str(state["iteration"] + 1), "--resume"]) == 0
+    _, _, info2 = load_checkpoint(out / "last.pt")
+    assert info2["train_state"]["iteration"] == state["iteration"] + 1
+
+
 def test_ddp_two_processes_on_cpu(tmp_path):
     out = tmp_path / "ddp"
     env = dict(os.environ, OMP_NUM_THREADS="1")

@@ -147,7 +147,8 @@ class Augmenter:
         radius = float(getattr(sample, "label_radius", 0.0))
         clouds = []
         for cloud, T_a in zip(sample.clouds, T, strict=True):
-            ego_xy = cloud[:, :2] @ T_a[:2, :2].T.astype(cloud.dtype) + T_a[:2, 3].astype(cloud.dtype)
+            R, t = T_a[:2, :2].T.astype(cloud.dtype), T_a[:2, 3].astype(cloud.dtype)
+            ego_xy = cloud[:, :2] @ R + t
             clouds.append(transform_cloud(G, cloud[self.labelled(ego_xy, radius)]))
         fused = sample.fused[self.labelled(sample.fused[:, :2], radius)]
         gt = transform_gt(np.asarray(sample.gt_boxes).reshape(-1, 7), theta, flip, scale)

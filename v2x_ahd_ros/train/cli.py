@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -17,6 +18,8 @@ import torch
 import yaml
 
 from ..config import ConfigError, load_config
+
+log = logging.getLogger("v2x_ahd_ros.train")
 
 
 def parse_set(items: list[str]) -> dict[str, object]:
@@ -75,6 +78,17 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, FileNotFoundError) as exc:   # e.g. unknown fusion method, no bags
         print(f"v2x-ahd-train: {exc}", file=sys.stderr)
         return 2
+    def stop(signum: int, _frame: object) -> None:
+        # First signal: finish the iteration, write last.pt, exit 0 (resume with --resume);
+        # a second one interrupts at once.
+        log.warning("%s: stopping after this iteration and saving %s/last.pt (again to abort)",
+                    signal.Signals(signum).name, args.out)
+        trainer.request_stop()
+        signal.signal(signum, signal.SIG_DFL if signum == signal.SIGTERM
+                      else signal.default_int_handler)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, stop)
     result = trainer.run()
     if trainer.is_main:
         # epochs_done counts complete epochs; a cut-short one shows as epoch_samples_done > 0.

@@ -243,6 +243,14 @@ def validate(model: V2XAHD, dataset: Any, batch_size: int = 1, mode: str = "inte
     return out
 
 
+def _ignore_interrupts(_worker_id: int) -> None:
+    """Loader workers ignore Ctrl-C (sent to the whole process group): the main process stops
+    the run cleanly and ends its workers itself."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 # ---------------------------------------------------------------------------- trainer
 class Trainer:
     def __init__(self, cfg: Config, train_paths: Sequence[str | Path],
@@ -260,6 +268,7 @@ class Trainer:
         self.epochs = self.cfg.train.epochs
         self.max_iters = max_iters
         self.time_budget_s = time_budget_s
+        self.stop_requested = False        # request_stop(): SIGINT / SIGTERM of the CLI
         self._t0 = time.perf_counter()
         self.device = resolve_device(device, self.local_rank)
         self.out = Path(out_dir)
@@ -292,6 +301,7 @@ class Trainer:
         # worker starts, so persistent workers would keep drawing epoch 0's augmentation forever.
         self.loader = DataLoader(self.train_set, batch_size=tc.batch_size, sampler=self.sampler,
                                  num_workers=tc.num_workers, collate_fn=CountingCollate(self.skips),
+                                 worker_init_fn=_ignore_interrupts,
                                  drop_last=False)
 
         model = V2XAHD(self.cfg).to(self.device)
@@ -438,7 +448,14 @@ class Trainer:
             self._env = (self.iteration, env)
         return self._env[1]
 
+    def request_stop(self) -> None:
+        """End the run after the current iteration: last.pt is written (no validation), so
+        ``--resume`` continues where it stopped. Safe to call from a signal handler."""
+        self.stop_requested = True
+
     def _done(self) -> bool:
+        if self.stop_requested:
+            return True
         if self.max_iters is not None and self.iteration >= self.max_iters:
             return True
         # A time budget ends the run early (then the last validation + checkpoint still happen).
@@ -516,7 +533,8 @@ class Trainer:
                            "wall_time_s": round(wall, 1),
                            "train": {k: v / max(steps, 1) for k, v in sums.items()}}
             last = self.epoch >= self.epochs or self._done()
-            if self.is_main and self.val_set is not None and (
+            # A stop request saves at once: validating could outlast a shutdown's grace period.
+            if self.is_main and self.val_set is not None and not self.stop_requested and (
                     last or (complete and self.epoch % self.cfg.train.val_every == 0)):
                 val = validate(unwrap(self.model), self.val_set, mode=self.val_mode,
                                progress=self.progress, protocol=self.cfg.train.val_protocol)
