@@ -142,6 +142,40 @@ def test_msa_backward_reaches_every_projection(msa):
     assert float(x.grad[1].abs().sum()) > 0
 
 
+def test_regroup_without_padding_is_a_view_with_the_same_values():
+    x = torch.arange(12.0).view(6, 2)
+    padded, present = regroup(x, torch.tensor([3, 3]))
+    assert padded.shape == (2, 3, 2) and bool(present.all())
+    assert padded.data_ptr() == x.data_ptr()
+    assert torch.equal(ungroup(padded, torch.tensor([3, 3])), x)
+
+
+@pytest.mark.parametrize("dim, heads", [(16, 3), (64, 2)])
+def test_msa_channel_major_fuse_matches_the_token_reference(dim, heads):
+    # fuse (batched 1x1-conv GEMMs on (C, H*W)) against fuse_reference (per-cell tokens):
+    # same fused map, same gradients for the input and every parameter.
+    torch.manual_seed(1)
+    m = build_fusion(FusionConfig.of("msa", dim=dim, heads=heads), 24).double().train()
+    x = torch.randn(2, 3, 24, H, W, dtype=torch.float64, requires_grad=True)
+    mask = torch.rand(2, 3, H, W) > 0.4
+    mask[:, 0] = True
+    mask[1, 2] = False                                   # an absent (padding) agent
+    g = torch.randn(2, dim, H, W, dtype=torch.float64)
+    res = []
+    for fuse in (m.fuse, m.fuse_reference):
+        x.grad = None
+        m.zero_grad()
+        y = fuse(x, mask)
+        (y * g).sum().backward()
+        grads = {k: p.grad.clone() for k, p in m.named_parameters()}
+        res.append((y.detach(), x.grad.clone(), grads))
+    (ya, xa, pa), (yb, xb, pb) = res
+    assert ya.shape == (2, dim, H, W) and torch.allclose(ya, yb, rtol=1e-10, atol=1e-12)
+    assert torch.allclose(xa, xb, rtol=1e-10, atol=1e-12)
+    for k in pa:
+        assert torch.allclose(pa[k], pb[k], rtol=1e-9, atol=1e-10), k
+
+
 # -- registry: one config dataclass per method, read by config.py ----------------------------
 def test_every_method_brings_its_own_config_and_aliases_resolve():
     from v2x_ahd_ros.model.fusion import fusion_aliases, fusion_class, fusion_config_class

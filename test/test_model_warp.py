@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from v2x_ahd_ros.config import GridSpec
-from v2x_ahd_ros.model.warp import affine_theta, warp_to_ego
+from v2x_ahd_ros.model.warp import affine_theta, warp_to_ego, warp_to_ego_reference
 
 GRID = GridSpec(x_range=(-25.6, 25.6), y_range=(-12.8, 12.8), voxel=(0.4, 0.4))   # 128 x 64
 STRIDE = 2
@@ -86,3 +86,29 @@ def test_theta_uses_both_extents():
     # On a 2:1 grid a 90 deg turn must scale the off-diagonal terms by the aspect ratio.
     th = affine_theta(se2(0, 0, math.pi / 2)[None], GRID)[0]
     assert th[0, 1].item() == pytest.approx(0.5) and th[1, 0].item() == pytest.approx(-2.0)
+
+
+@pytest.mark.parametrize("poses", [
+    [None, (3.0, -1.0, 0.4), None, (-5.0, 2.0, 2.0)],    # egos and others mixed
+    [(3.0, -1.0, 0.4), (0.4, 0.2, -0.1)],                # nothing to skip
+    [None, None],                                        # only egos: no resampling at all
+])
+def test_identity_skip_matches_the_full_warp_with_gradients(poses):
+    # warp_to_ego resamples only the non-identity rows; the reference resamples every row and
+    # puts the identity ones back: the same values, mask and input gradient.
+    h, w = GRID.feature_shape(STRIDE)
+    T = torch.stack([torch.eye(4) if p is None else se2(*p).float() for p in poses])
+    feat = torch.rand(len(poses), 5, h, w, dtype=torch.float64, requires_grad=True)
+    g = torch.randn(len(poses), 5, h, w, dtype=torch.float64)
+    outs = []
+    for fn in (warp_to_ego, warp_to_ego_reference):
+        feat.grad = None
+        warped, inside = fn(feat, T, GRID)
+        (warped * g).sum().backward()
+        outs.append((warped.detach(), inside, feat.grad.clone()))
+    (wa, ia, ga), (wb, ib, gb) = outs
+    assert torch.equal(ia, ib)
+    assert torch.allclose(wa, wb, rtol=0, atol=1e-12) and torch.allclose(ga, gb, rtol=0, atol=1e-12)
+    for i, p in enumerate(poses):
+        if p is None:
+            assert torch.equal(wa[i], feat[i].detach()) and torch.equal(ga[i], g[i])

@@ -73,14 +73,37 @@ def warp_to_ego(features: Tensor, T_ego_agent: Tensor, grid: GridSpec) -> tuple[
         )
     n, _, h, w = features.shape
     theta = affine_theta(T_ego_agent, grid)
+    # The grid comes from the poses alone (no gradient), so grid_sample's backward only needs
+    # the input gradient; the CPU kernel still computes a grid gradient, which is why the
+    # identity rows below skip it altogether.
     sample = F.affine_grid(theta.to(features.dtype), [n, 1, h, w], align_corners=False)
-    warped = F.grid_sample(features, sample, mode="bilinear", padding_mode="zeros",
-                           align_corners=False)
     inside = (sample.abs() <= 1.0).all(dim=-1).unsqueeze(1)
     ident = is_identity(T_ego_agent)
-    if bool(ident.any()):
-        # Keep the ego's own map bit-exact (and skip interpolation noise for it).
-        keep = ident.view(n, 1, 1, 1)
-        warped = torch.where(keep, features, warped)
-        inside = inside | keep
+    moved = (~ident).nonzero()[:, 0]
+    if moved.numel() == n:
+        warped = _sample(features, sample)
+    elif moved.numel() == 0:
+        warped = features
+    else:
+        # The ego's own map stays bit-exact and is not resampled at all (one of every sample's
+        # maps): only the other rows go through grid_sample, then land in a copy of the input.
+        warped = features.index_copy(
+            0, moved, _sample(features.index_select(0, moved), sample.index_select(0, moved)))
+    inside = inside | ident.view(n, 1, 1, 1)
     return warped, inside
+
+
+def _sample(features: Tensor, sample: Tensor) -> Tensor:
+    return F.grid_sample(features, sample, mode="bilinear", padding_mode="zeros",
+                         align_corners=False)
+
+
+def warp_to_ego_reference(features: Tensor, T_ego_agent: Tensor,
+                          grid: GridSpec) -> tuple[Tensor, Tensor]:
+    """The straightforward warp (every row resampled, identity rows then put back): for tests."""
+    n, _, h, w = features.shape
+    sample = F.affine_grid(affine_theta(T_ego_agent, grid).to(features.dtype), [n, 1, h, w],
+                           align_corners=False)
+    keep = is_identity(T_ego_agent).view(n, 1, 1, 1)
+    warped = torch.where(keep, features, _sample(features, sample))
+    return warped, (sample.abs() <= 1.0).all(dim=-1).unsqueeze(1) | keep

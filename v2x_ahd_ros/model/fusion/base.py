@@ -121,9 +121,14 @@ def agent_slots(record_len: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def regroup(x: Tensor, record_len: Tensor) -> tuple[Tensor, Tensor]:
-    """(sum A, ...) -> padded (B, L, ...) with L = max agents, and a (B, L) presence mask."""
-    sample, slot = agent_slots(record_len)
+    """(sum A, ...) -> padded (B, L, ...) with L = max agents, and a (B, L) presence mask.
+
+    When every sample has L agents there is no padding and the result is a view of ``x``."""
     b, l = record_len.numel(), int(record_len.max())
+    if b * l == x.shape[0]:         # sum = B * max: every sample has L agents
+        return x.view((b, l) + tuple(x.shape[1:])), torch.ones(b, l, dtype=torch.bool,
+                                                               device=x.device)
+    sample, slot = agent_slots(record_len)
     out = x.new_zeros((b, l) + tuple(x.shape[1:]))
     out[sample, slot] = x
     present = torch.zeros(b, l, dtype=torch.bool, device=x.device)

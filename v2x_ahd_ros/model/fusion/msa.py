@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import torch
 from torch import Tensor, nn
 
 from ...config import ConfigError
@@ -64,17 +65,42 @@ class MSAFusion(FusionBase):
 
     def fuse(self, x: Tensor, mask: Tensor) -> Tensor:
         b, l, c, h, w = x.shape
-        # Tokens (N, L, C) with N = B * H * W cells; then everything is per-cell, vectorized.
+        p = h * w
+        # Channel-major throughout: each Linear is one batched GEMM W @ (C, H*W) per map (a 1x1
+        # conv), so the (B, L, C, H, W) input is never transposed into per-cell tokens (that
+        # copy cost more than the attention) and the output is (B, dim, H, W) as it stands.
+        # Per cell the arithmetic is the token formulation's (``fuse_reference``).
+        tok = _linear_cm(self.neck, x.reshape(b * l, c, p))                  # (B L, dim, P)
+        q = _linear_cm(self.w_q, tok.view(b, l, -1, p)[:, 0])
+        q = q.view(b, 1, self.heads, self.head_dim, p)
+        k = _linear_cm(self.w_k, tok).view(b, l, self.heads, self.head_dim, p)
+        v = _linear_cm(self.w_v, tok).view(b, l, self.heads, self.head_dim, p)
+        scores = (q * k).sum(3) * self.scale                                  # (B, L, heads, P)
+        scores = scores.masked_fill(~mask.reshape(b, l, 1, p), float("-inf"))
+        attn = scores.softmax(dim=1)
+        out = (attn[:, :, :, None] * v).sum(1).reshape(b, self.heads * self.head_dim, p)
+        return _linear_cm(self.proj, _linear_cm(self.w_o, out)).view(b, self.out_channels, h, w)
+
+    def fuse_reference(self, x: Tensor, mask: Tensor) -> Tensor:
+        """The same attention on per-cell (N, L, C) tokens, as written first (for tests)."""
+        b, l, c, h, w = x.shape
         tokens = self.neck(x.permute(0, 3, 4, 1, 2).reshape(b * h * w, l, c))   # (N, L, dim)
         valid = mask.permute(0, 2, 3, 1).reshape(b * h * w, l)
         n = tokens.shape[0]
         q = self.w_q(tokens[:, 0]).view(n, 1, self.heads, self.head_dim)
         k = self.w_k(tokens).view(n, l, self.heads, self.head_dim)
         v = self.w_v(tokens).view(n, l, self.heads, self.head_dim)
-        # L is a handful of agents: broadcast-multiply + sum beats N tiny batched matmuls.
         scores = (q * k).sum(-1) * self.scale                                   # (N, L, heads)
         scores = scores.masked_fill(~valid[:, :, None], float("-inf"))
         attn = scores.softmax(dim=1)
         out = (attn[..., None] * v).sum(1).reshape(n, self.heads * self.head_dim)
         out = self.proj(self.w_o(out))
         return out.view(b, h, w, self.out_channels).permute(0, 3, 1, 2).contiguous()
+
+
+def _linear_cm(layer: nn.Linear, x: Tensor) -> Tensor:
+    """``layer`` on channel-major (N, C_in, P) -> (N, C_out, P): bias + W @ x as one bmm."""
+    weight = layer.weight.expand(x.shape[0], *layer.weight.shape)
+    if layer.bias is None:
+        return torch.bmm(weight, x)
+    return torch.baddbmm(layer.bias.view(1, -1, 1), weight, x)
