@@ -135,3 +135,31 @@ def test_head_channels_and_prior():
     assert torch.sigmoid(out.cls).mean().item() == pytest.approx(0.01, rel=1e-3)
     no_dir = AnchorHead(8, 2, HeadConfig(direction_classifier=False))
     assert no_dir(torch.zeros(1, 8, 2, 2)).dir is None
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_gemm_head_matches_the_conv_head_with_gradients(channels_last):
+    # AnchorHead.forward (1x1 convs as GEMMs writing NHWC memory) against the nn.Conv2d calls:
+    # same maps, same flat() view, same gradients, for an input in either memory format.
+    torch.manual_seed(3)
+    head = AnchorHead(12, 4, HeadConfig()).double()
+    x = torch.randn(2, 12, 6, 10, dtype=torch.float64)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    x.requires_grad_(True)
+    res = []
+    for fwd in (head.forward, head.forward_reference):
+        x.grad = None
+        head.zero_grad()
+        out = fwd(x)
+        flat = [t for t in out.flat() if t is not None]
+        sum((t * torch.linspace(-1, 1, t.numel(), dtype=t.dtype).view(t.shape)).sum()
+            for t in flat).backward()
+        grads = {k: p.grad.clone() for k, p in head.named_parameters()}
+        res.append(([t.detach() for t in flat], x.grad.clone(), grads))
+    (fa, xa, pa), (fb, xb, pb) = res
+    for a, b in zip(fa, fb, strict=True):
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-12)
+    assert torch.allclose(xa, xb, rtol=1e-12, atol=1e-12)
+    for k in pa:
+        assert torch.allclose(pa[k], pb[k], rtol=1e-12, atol=1e-12), k

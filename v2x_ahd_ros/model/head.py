@@ -68,7 +68,26 @@ class AnchorHead(nn.Module):
         nn.init.zeros_(self.reg.bias)
 
     def forward(self, x: Tensor) -> HeadOutput:
+        # Each 1x1 conv as one GEMM that writes (B, H, W, channels) memory: ``flat`` (the loss,
+        # decoding) then reads the maps without a transposing copy (which cost more than the
+        # convolutions), and there is no single-thread slow_conv2d path for 1x1 kernels.
+        return HeadOutput(conv1x1_nhwc(self.cls, x), conv1x1_nhwc(self.reg, x),
+                          None if self.dir is None else conv1x1_nhwc(self.dir, x))
+
+    def forward_reference(self, x: Tensor) -> HeadOutput:
+        """The plain ``nn.Conv2d`` calls (for tests)."""
         return HeadOutput(self.cls(x), self.reg(x), None if self.dir is None else self.dir(x))
+
+
+def conv1x1_nhwc(conv: nn.Conv2d, x: Tensor) -> Tensor:
+    """``conv(x)`` for a 1x1, stride-1 ``conv``: (B, C, H, W) -> (B, C_out, H, W) whose memory is
+    (B, H, W, C_out) (channels_last). Reads ``x`` in either layout without copying it."""
+    b, c, h, w = x.shape
+    cout = conv.out_channels
+    xt = x.permute(0, 2, 3, 1).reshape(b, h * w, c)          # a view for NCHW and NHWC alike
+    wt = conv.weight.view(cout, c).t().expand(b, c, cout)
+    y = torch.bmm(xt, wt) if conv.bias is None else torch.baddbmm(conv.bias, xt, wt)
+    return y.view(b, h, w, cout).permute(0, 3, 1, 2)
 
 
 def empty_detections(device: torch.device | str = "cpu") -> Detections:
