@@ -244,11 +244,12 @@ def validate(model: V2XAHD, dataset: Any, batch_size: int = 1, mode: str = "inte
 
 
 def _ignore_interrupts(_worker_id: int) -> None:
-    """Loader workers ignore Ctrl-C (sent to the whole process group): the main process stops
-    the run cleanly and ends its workers itself."""
+    """Loader workers ignore Ctrl-C and SIGTERM (sent to the whole process group or service):
+    the main process stops the run cleanly and ends its workers itself."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 # ---------------------------------------------------------------------------- trainer
