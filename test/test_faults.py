@@ -225,13 +225,12 @@ def test_encoder_killed_and_restarted(rig: Rig) -> None:
     later = sorted(s for s in fused if s >= first)
     print(f"fault kill/restart: agents fused while cav_1 dead {[fused.get(s) for s in dead]}, "
           f"from its first feature on {[fused[s] for s in later]}")
-    # Back soon after its return. The issue asks for one frame; measured here: 4-5 frames after
-    # the probe first sees the restarted encoder's feature (cause not yet found: the fusion
-    # node's reader matching the new writer later than the probe is the suspect). This bounds
-    # the recovery at 10 frames (1 s) and prints the figure; the gap is in bench/README.md.
+    # Back within one frame of its return. (The start-up load of the new process makes the
+    # other encoders fall behind and catch up on their queued sweeps; the fusion node keeps
+    # the restarted agent's contributions until the ego's frames reach them, buffer_per_agent.)
     back_in = next((i for i, s in enumerate(later) if fused[s] == 3), None)
     print(f"fault kill/restart: cav_1 fused again {back_in} frames after its first feature")
-    assert back_in is not None and back_in <= 10, (
+    assert back_in is not None and back_in <= 1, (
         {s: fused[s] for s in later}, first, max(fused), len(rig.dets), len(rig.fused),
         rig.values("cav_0"), rig.values("cav_0/fusion"))
     # and stays fused (a freshly started process may still be slow on one sweep, then stale)

@@ -419,6 +419,24 @@ def test_fusion_buffer_overflow_is_counted(runner, scene, feats):
     assert str(T0) in msgs[0] and "max 3" in msgs[0]
 
 
+def test_lagging_ego_still_fuses_an_agent_that_ran_ahead(runner, scene, feats):
+    """The ego's sweeps arrive 12 frames (1.2 s) behind another agent's features (its encoder
+    catching up a queue): every ego frame still fuses that agent, nothing is dropped."""
+    diag, _ = _diag()
+    fus = FusionCore(FusionParams(ego_id="cav_0", agents=("cav_0", "cav_1"), wait_s=0.05,
+                                  max_age_s=0.15), runner, diag)
+    lag, fused = 12, []
+    for k in range(lag + 8):
+        now = T0 + k * 100 * MS
+        fus.on_feature(_fields_at(feats, "cav_1", now), now, "cav_1")
+        if k >= lag:
+            ego_stamp = T0 + (k - lag) * 100 * MS
+            fused += [o.agents for o in fus.on_feature(_fields_at(feats, "cav_0", ego_stamp),
+                                                       now)]
+    assert fused == [["cav_0", "cav_1"]] * 8, fused
+    assert not diag.drops, dict(diag.drops)
+
+
 def test_clouds_waiting_for_a_pose_are_capped(scene):
     frame, _ = scene
     diag, msgs = _diag()

@@ -65,7 +65,11 @@ class FusionParams:
     future_tolerance_s: float = 0.5     # < 0: no check
     ego_sensor_height: float = 1.8      # early mode (the ego's cloud carries no height)
     frame_id: str = ""                  # default <ego>/lidar
-    buffer_per_agent: int = 8           # unused contributions kept per agent (oldest dropped)
+    # Unused contributions kept per agent (oldest dropped). It bounds how far the ego may lag
+    # behind an agent and still fuse it: 32 = 3.2 s at 10 Hz. With 8, an ego encoder catching up
+    # on queued sweeps after a CPU hiccup (another process starting) lost the contributions it
+    # needed next, and a restarted agent was fused again only 4-6 frames after its return.
+    buffer_per_agent: int = 32
     clock_jump_s: float = 1.0           # an ego stamp this far back is a clock jump: reset (<0 off)
 
     def __post_init__(self) -> None:
