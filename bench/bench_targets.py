@@ -15,6 +15,7 @@ those frames:
     .venv/bin/python bench/bench_targets.py --checkpoint runs/compact_v2/last.pt \
         --bags data/benchmark_v2/val/* --json /tmp/targets.json
     .venv/bin/python bench/bench_targets.py ... --modes intermediate none --frame-stride 2
+    .venv/bin/python bench/bench_targets.py --merge a.json b.json     # modes run in parallel
 
 ``--frame-stride k`` scores every k-th frame of each scenario (quicker; say so when reporting).
 """
@@ -140,13 +141,24 @@ def report(res: dict[str, dict]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--bags", nargs="+", required=True)
+    ap.add_argument("--merge", nargs="+", type=Path, metavar="JSON",
+                    help="report on the --json files of earlier runs (e.g. modes run in parallel)")
+    ap.add_argument("--checkpoint")
+    ap.add_argument("--bags", nargs="+")
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     ap.add_argument("--egos", default="vehicles", help="as v2x-ahd-eval (default: vehicles)")
     ap.add_argument("--frame-stride", type=int, default=1)
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
+    if a.merge:
+        res = {}
+        for p in a.merge:
+            res.update(json.loads(p.read_text())["results"])
+        for line in report(res):
+            print(line)
+        return 0
+    if not (a.checkpoint and a.bags):
+        ap.error("--checkpoint and --bags are needed (or --merge)")
     res = {m: run_mode(a.checkpoint, a.bags, m, a.frame_stride, a.egos) for m in a.modes}
     for line in report(res):
         print(line)
