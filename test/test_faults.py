@@ -175,6 +175,19 @@ class Rig:
                               "fresh diagnostics")
         return diag_values(self.diag, hw)
 
+    def settled_values(self, timeout: float = 15.0) -> dict[str, dict[str, str]]:
+        """Diagnostics of every encoder once each has dealt with every cloud it received
+        (published or dropped): a loaded CPU may still be working off queued sweeps, whose
+        late features would otherwise count in the next measurement."""
+        deadline = time.monotonic() + timeout
+        while True:
+            vals = {a: self.values(a) for a in AGENTS}
+            if all(_n(v, "count/received") == _n(v, "count/published") + sum(
+                    _n(v, k) for k in v if k.startswith("drop/")) for v in vals.values()):
+                return vals
+            assert time.monotonic() < deadline, vals
+            self.probe.spin_for(0.3)
+
     def close(self) -> list[int]:
         codes = [p.stop() for p in self.procs]
         self.stop_relay(self.relay)
@@ -280,7 +293,7 @@ def test_loss_20pct_on_best_effort_clouds(rig: Rig) -> None:
         rig.probe.spin_until(lambda: all(node.count_subscribers(f"/{a}/lidar/points_tx") == 1
                                          for a in AGENTS), 30, "cloud relay up", rig.procs)
         rig.settle(1.0)
-        before = {a: rig.values(a) for a in AGENTS}
+        before = rig.settled_values()
         n_det = len(rig.dets)
         stamps = rig.step(40, via_tx=True)
         rig.settle(1.5)
