@@ -153,12 +153,13 @@ def detection_bag_frames(path: str | Path, egos: Sequence[str] | None,
 
 def _every_kth_frame(samples: Iterator[Any], k: int) -> Iterator[Any]:
     """Samples of every k-th frame (distinct stamp) of each scenario, in stream order."""
-    seen: dict[str, list[int]] = {}
+    seen: dict[str, tuple[int, int]] = {}          # scenario -> (last stamp, frames before it)
     for s in samples:
-        stamps = seen.setdefault(s.scenario, [])
-        if not stamps or stamps[-1] != s.stamp_ns:
-            stamps.append(s.stamp_ns)
-        if (len(stamps) - 1) % k == 0:
+        last, n = seen.get(s.scenario, (None, -1))
+        if last != s.stamp_ns:
+            last, n = s.stamp_ns, n + 1
+            seen[s.scenario] = (last, n)
+        if n % k == 0:
             yield s
 
 
