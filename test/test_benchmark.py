@@ -117,13 +117,72 @@ def test_latency_uses_older_sweeps_of_the_other_agents():
 def test_schedule_fits_eight_hours():
     plan = build_plan()
     assert len(plan.trains) == 24 and len({e.id for e in plan.evals}) == len(plan.evals)
-    measured = {t: {"cpu_s_per_iter": 1.0} for t in plan.trains}
-    iters, text = schedule(measured, 300, 8 * 3600, eval_s_per_frame=0.5, data_s=1800)
+    runs = {t: {"loop_s_per_iter": 1.0, "startup_s": 10.0} for t in plan.trains}
     n_evals = len({(e.train, e.strategy, e.condition[0]) for e in plan.evals})
     assert n_evals < len(plan.evals)          # shared checkpoints are evaluated once
-    evals_s = n_evals * 300 * 0.5
-    assert iters == int((8 * 3600 - 1800 - evals_s) / 24)
-    assert f"{iters} iterations per run" in text
+    for jobs in (1, 2):
+        measured = {"jobs": jobs, "runs": runs, "eval_s_per_sample": 0.5}
+        iters, text = schedule(measured, 200, 8 * 3600, data_s=1800)
+        # every run's iterations + start-ups + evaluations, shared by `jobs` processes
+        evals_s = n_evals * 200 * 0.5 / jobs
+        assert iters == int((8 * 3600 - 1800 - evals_s - 24 * 10.0 / jobs) / (24 / jobs))
+        assert f"{iters} iterations per run" in text
+        wall = (24 * (iters * 1.0 + 10.0)) / jobs + evals_s + 1800
+        assert 8 * 3600 - 24 / jobs <= wall <= 8 * 3600
+
+
+def _quick_runs(*ids: str) -> list:
+    plan = build_plan(quick=True)
+    return [plan.trains[i] for i in ids]
+
+
+def test_parallel_trainings_resume_a_run_cut_short(quick, tmp_path):
+    """--jobs: one-thread v2x-ahd-train processes side by side, each with its CPU time; a run
+    that stops before its iterations (time budget) is not done, and the next call resumes it
+    from its last.pt instead of starting over."""
+    from v2x_ahd_ros.benchmark.runner import run_trainings, train_argv
+
+    out, _ = quick
+    data = out / "data"
+    runs = _quick_runs("none", "fcooper")
+    got = run_trainings(runs, data, tmp_path, 1, 2, "cpu", jobs=2)
+    for r in runs:
+        info = got[r.id]
+        assert info["finished"] and info["iterations"] == 2 and info["cpu_s"] > 0
+        assert (tmp_path / "runs" / r.id / "run.json").exists()
+        assert "--resume" not in info["command"]
+        log = (tmp_path / "runs" / r.id / "train.log").read_text()
+        assert "training" in log
+    # Done runs are skipped, nothing retrained.
+    again = run_trainings(runs, data, tmp_path, 1, 2, "cpu", jobs=2)
+    assert all(i["skipped"] for i in again.values())
+    # A deadline already past: nothing starts, nothing is marked done.
+    fresh = _quick_runs("v2vnet")
+    assert run_trainings(fresh, data, tmp_path, 1, 2, "cpu", jobs=2, deadline=0.0) == {}
+    assert not (tmp_path / "runs" / "v2vnet").exists()
+    # An unfinished run (last.pt, no run.json): the next call resumes it.
+    run_dir = tmp_path / "runs" / "fcooper"
+    (run_dir / "run.json").unlink()
+    argv = train_argv(runs[1], data, run_dir, 1, 3, 1, "cpu")
+    assert argv[argv.index("--resume") + 1] == str(run_dir / "last.pt")
+    res = run_trainings(runs[1:], data, tmp_path, 1000, 3, "cpu", jobs=2)["fcooper"]
+    assert res["finished"] and res["iterations"] == 3
+    assert "resumed from" in (run_dir / "train.log").read_text()
+
+
+def test_time_budget_stops_resumably(quick, tmp_path, capsys):
+    """A full call whose time budget ends before the plan: exit 3, the call recorded in
+    legs.json, the iterations per run fixed in plan.json; a different --iters is refused."""
+    out, _ = quick
+    argv = ["--out", str(tmp_path), "--data", str(out / "data"), "--iters", "2",
+            "--time-budget", "0", "--jobs", "2"]
+    assert bench_main(argv) == 3
+    assert "run the same command again" in capsys.readouterr().err
+    legs = json.loads((tmp_path / "legs.json").read_text())
+    assert legs[-1]["complete"] is False and legs[-1]["trains_done"] == 0
+    assert json.loads((tmp_path / "plan.json").read_text())["iterations_per_run"] == 2
+    assert bench_main(argv[:4] + ["--iters", "5", "--time-budget", "0"]) == 2
+    assert "planned with 2 iterations" in capsys.readouterr().err
 
 
 def test_eval_cli_reproduces_a_row(quick, tmp_path, capsys):

@@ -197,11 +197,11 @@ def test_checkpoint_on_bags_runs_the_model_through_the_training_view(tmp_path, c
 def test_frame_stride_keeps_every_kth_frame_with_all_its_egos():
     from types import SimpleNamespace
 
-    from v2x_ahd_ros.eval.cli import _every_kth_frame
+    from v2x_ahd_ros.data.view import every_kth_frame
 
     stream = [SimpleNamespace(scenario=scn, stamp_ns=t, ego=e)
               for scn in ("a", "b") for t in range(5) for e in ("cav_0", "cav_1")]
-    kept = [(s.scenario, s.stamp_ns, s.ego) for s in _every_kth_frame(iter(stream), 2)]
+    kept = [(s.scenario, s.stamp_ns, s.ego) for s in every_kth_frame(iter(stream), 2)]
     assert kept == [(scn, t, e) for scn in ("a", "b") for t in (0, 2, 4)
                     for e in ("cav_0", "cav_1")]
-    assert len(list(_every_kth_frame(iter(stream), 1))) == len(stream)
+    assert len(list(every_kth_frame(iter(stream), 1))) == len(stream)

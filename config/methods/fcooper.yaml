@@ -1,5 +1,5 @@
 # F-Cooper (Chen et al., SEC 2019): element-wise max fusion (registered as "max"), no KD.
-base: ../compact.yaml
+base: ../bench_v2.yaml
 name: fcooper
 fusion: {method: max}
 loss: {lambda_kd: 0.0}

@@ -1,5 +1,5 @@
 # V2VNet (Wang et al., ECCV 2020): pose-aware message passing, ConvGRU, 2 rounds, no KD.
-base: ../compact.yaml
+base: ../bench_v2.yaml
 name: v2vnet
 fusion: {method: v2vnet, hidden: 32, rounds: 2}
 loss: {lambda_kd: 0.0}

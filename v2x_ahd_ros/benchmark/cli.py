@@ -1,15 +1,20 @@
 """``v2x-ahd-benchmark``: train and evaluate every fusion method; write docs/results.{md,json}.
 
     v2x-ahd-benchmark --quick --out /tmp/bench_quick           # tiny end-to-end run (~1 min)
-    v2x-ahd-benchmark --measure 8 --out runs/bench             # CPU s/iteration per config
-    v2x-ahd-benchmark --schedule --out runs/bench              # the 8-hour plan from them
-    v2x-ahd-benchmark --out runs/bench --data data/benchmark [--recipe v2]   # the full run
+    v2x-ahd-benchmark --out runs/bench --data data/benchmark_v2 --jobs 2 --measure 20
+    v2x-ahd-benchmark --out runs/bench --data data/benchmark_v2 --jobs 2 --schedule
+    v2x-ahd-benchmark --out runs/bench --data data/benchmark_v2 --jobs 2 [--time-budget MIN]
 
-The full run reuses (or generates with ``v2x-ahd-sim benchmark``) the train/val/test splits,
-trains every run of the plan (v2x_ahd_ros.benchmark.plan) with the same number of iterations,
-evaluates on the test split and resumes: finished runs and evaluations are skipped, everything
-stays under --out. Results go to --docs (default docs/ of this checkout; --quick writes them
-under --out unless --docs is given).
+The full run reuses (or generates with ``v2x-ahd-sim benchmark``, recipe v2 by default) the
+train/val/test splits, trains every run of the plan (v2x_ahd_ros.benchmark.plan) with the same
+number of iterations, evaluates every ``--frame-stride``-th frame of every test scenario under
+the v2 protocol and resumes: finished runs and evaluations are skipped, a run cut short by
+``--time-budget`` (or a signal) continues from its last.pt, everything stays under --out. It
+exits 0 when the report is written and 3 when the time budget ended it first (run the same
+command again). ``--measure N`` times N iterations of every distinct config with ``--jobs``
+runs side by side, the way the full run trains; ``--schedule`` turns that into the iterations
+per run that fit 8 hours of this machine. Results go to --docs (default docs/ of this
+checkout; --quick writes them under --out unless --docs is given).
 """
 
 from __future__ import annotations
@@ -21,11 +26,22 @@ import logging
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from .plan import build_plan
-from .runner import ensure_data, machine, run_plan, run_training
+from .runner import (
+    count_eval_samples,
+    ensure_data,
+    machine,
+    run_eval,
+    run_plan,
+    run_training,
+    run_trainings,
+    test_bags,
+)
 
 BUDGET_S = 8 * 3600
+EXIT_INCOMPLETE = 3
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -43,103 +59,175 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iters", type=int, default=None,
                    help="training iterations of every run (default: the schedule's, quick: 2)")
     p.add_argument("--max-frames", type=int, default=None,
-                   help="test samples per evaluation (default: quick 4, full 300)")
+                   help="at most N test samples per evaluation (default: quick 3, full all)")
+    p.add_argument("--frame-stride", type=int, default=None, metavar="K",
+                   help="evaluate every K-th frame of every test scenario, each with all its "
+                        "vehicle egos (default: quick 1, full 5)")
+    p.add_argument("--protocol", default="v2", choices=("v2", "opencood"),
+                   help="evaluation protocol (v2x-ahd-eval --protocol); default v2")
     p.add_argument("--latency-samples", type=int, default=None, help="default quick 2, full 20")
     p.add_argument("--paper", action="store_true",
                    help="paper geometry and widths (default when --device resolves to cuda)")
     p.add_argument("--measured", type=Path, default=None,
                    help="a measure.json whose 8-hour schedule goes into the report")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=int, default=1, help="torch threads with --jobs 1")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="parallel one-thread training / evaluation processes (2 on 2 cores)")
+    p.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
+                   help="stop (resumably) after this many minutes; exit code 3")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
     p.add_argument("--docs", type=Path, default=None, help="where results.md/json/png go")
     p.add_argument("--measure", type=int, default=None, metavar="N",
-                   help="only measure CPU s/iteration of every Table 2 config (N iterations)")
+                   help="only time N iterations of every Table 2 config, --jobs side by side")
     p.add_argument("--schedule", action="store_true",
                    help="print the 8-hour schedule from OUT/measure.json and exit")
     return p
 
 
-def measure(args: argparse.Namespace, data: Path) -> dict[str, dict[str, float]]:
-    """N training iterations of each distinct config; CPU seconds per iteration."""
+def measure(args: argparse.Namespace, data: Path) -> dict[str, Any]:
+    """N training iterations of each distinct config, ``--jobs`` of them side by side (as the
+    full run trains), then one evaluation per strategy on a few test samples. Wall seconds per
+    iteration of the training loop (each under the others' load), start-up per run, CPU
+    seconds, and wall seconds per evaluated sample."""
     plan = build_plan(quick=args.quick)
     out = args.out / "measure"
-    res = {}
-    for tid, run in plan.trains.items():
-        if "_T" in tid or tid.startswith("ablation"):
-            continue          # same cost as their base config
-        info = run_training(run, data, out, 1, args.measure, args.threads, "cpu")
-        res[tid] = {"cpu_s_per_iter": info["cpu_s_per_iter"], "iterations": info["iterations"],
-                    "wall_s": info["wall_s"]}
-        print(f"{tid:24s} {info['cpu_s_per_iter']:7.3f} CPU s/iter "
-              f"({info['iterations']} iterations, {info['wall_s']:.0f} s wall)", flush=True)
+    runs = [r for tid, r in plan.trains.items()
+            if "_T" not in tid and not tid.startswith("ablation")]   # same cost as their base
+    if args.jobs > 1:
+        infos = run_trainings(runs, data, out, 1000, args.measure, "cpu", args.jobs)
+    else:
+        infos = {r.id: run_training(r, data, out, 1000, args.measure, args.threads, "cpu")
+                 for r in runs}
+    res: dict[str, Any] = {"jobs": args.jobs, "iterations": args.measure, "runs": {}}
+    for tid, info in infos.items():
+        res["runs"][tid] = {k: info[k] for k in ("loop_s_per_iter", "cpu_s_per_iter", "wall_s",
+                                                 "loop_wall_s", "iterations")}
+        res["runs"][tid]["startup_s"] = round(info["wall_s"] - info["loop_wall_s"], 1)
+        print(f"{tid:24s} {info['loop_s_per_iter']:7.3f} s/iter wall "
+              f"({info['cpu_s_per_iter']:.3f} CPU s/iter, {info['iterations']} iterations, "
+              f"{res['runs'][tid]['startup_s']:.0f} s start-up)", flush=True)
+    n = 12
+    ev_s = []
+    for ev in plan.evals:
+        if ev.condition[0] == "clean" and ev.train in infos and ev.strategy in (
+                "intermediate", "early", "late") and ev.method in ("v2xahd", "early", "late"):
+            r = run_eval(ev, Path(infos[ev.train]["checkpoint"]), data, out, n, "vehicles",
+                         1, args.protocol)
+            ev_s.append(r["wall_s"] / max(1, r["frames"]))
+            print(f"eval {ev.id:18s} {ev_s[-1]:.3f} s/sample ({r['frames']} samples)")
+    res["eval_s_per_sample"] = round(max(ev_s), 3) if ev_s else None
     (args.out / "measure.json").write_text(json.dumps(res, indent=1))
     return res
 
 
-def schedule(measured: dict[str, dict[str, float]], n_eval_frames: int, budget_s: float,
-             eval_s_per_frame: float = 0.4, data_s: float = 1500.0) -> tuple[int, str]:
-    """Iterations per run so that all runs + evaluations fit ``budget_s`` of CPU.
+def schedule(measured: dict[str, Any], n_eval_samples: int, budget_s: float,
+             data_s: float = 0.0) -> tuple[int, str]:
+    """Iterations per run so that every run + evaluation fits ``budget_s`` of wall time.
 
-    Defaults measured on this machine (2 cores, shared): evaluation 0.28-0.38 CPU s per test
-    sample for the compact intermediate methods (bag reading + model + message encoding), data
-    generation ~1 s per frame (16 scenarios x 80 frames ~ 25 min)."""
+    ``measured`` is ``--measure``'s JSON: with ``jobs`` processes side by side, the training
+    wall time is the sum over runs of (s/iteration x iterations + start-up), divided by jobs;
+    the evaluations take ``n_eval_samples`` x s/sample each, divided by jobs."""
     plan = build_plan()
+    runs, jobs = measured["runs"], max(1, int(measured.get("jobs", 1)))
 
-    def cost(tid: str) -> float:
-        base = tid.split("_T")[0] if "_T" in tid else ("fcooper" if tid.startswith("ablation")
-                                                       else tid)
-        return measured.get(base, {}).get("cpu_s_per_iter", max(
-            v["cpu_s_per_iter"] for v in measured.values()))
+    def base(tid: str) -> dict[str, float]:
+        b = tid.split("_T")[0] if "_T" in tid else ("fcooper" if tid.startswith("ablation")
+                                                    else tid)
+        return runs.get(b) or max(runs.values(), key=lambda v: v["loop_s_per_iter"])
 
-    per_iter = sum(cost(t) for t in plan.trains)
+    per_iter = sum(base(t)["loop_s_per_iter"] for t in plan.trains) / jobs
+    startup = sum(base(t)["startup_s"] for t in plan.trains) / jobs
     n_evals = len({(e.train, e.strategy, e.condition[0]) for e in plan.evals})   # deduplicated
-    eval_s = n_evals * n_eval_frames * eval_s_per_frame
-    train_s = budget_s - eval_s - data_s
+    eval_s_per_sample = measured.get("eval_s_per_sample") or 0.4
+    eval_s = n_evals * n_eval_samples * eval_s_per_sample / jobs
+    train_s = budget_s - eval_s - data_s - startup
     iters = max(0, int(train_s / per_iter))
-    lines = [f"- {len(plan.trains)} training runs, {n_evals} evaluations "
-             f"of {n_eval_frames} test samples each.",
-             f"- Sum of CPU s/iteration over the runs (measured, `--measure`): {per_iter:.1f} s.",
+    lines = [f"- {len(plan.trains)} training runs and {n_evals} evaluations of "
+             f"{n_eval_samples} test samples each, {jobs} process(es) side by side.",
+             f"- Training: {per_iter:.2f} s of wall time per iteration of all the runs together "
+             f"(each run's s/iteration measured with `--measure` under the same load, "
+             f"divided by {jobs}) + {startup / 60:.0f} min of start-ups.",
              f"- Budget {budget_s / 3600:.1f} h = data generation ~{data_s / 60:.0f} min + "
-             f"evaluation ~{eval_s / 60:.0f} min ({eval_s_per_frame} s/sample) + training "
-             f"{train_s / 60:.0f} min -> **{iters} iterations per run** "
+             f"evaluation ~{eval_s / 60:.0f} min ({eval_s_per_sample:.3f} s/sample) + training "
+             f"{(train_s + startup) / 60:.0f} min -> **{iters} iterations per run** "
              f"(batch 2: {2 * iters} samples).",
-             "- Per run: " + ", ".join(f"{t} {cost(t):.2f} s/it ~{cost(t) * iters / 60:.0f} min"
-                                        for t in plan.trains) + "."]
+             "- Per run: " + ", ".join(
+                 f"{t} {base(t)['loop_s_per_iter']:.2f} s/it "
+                 f"~{(base(t)['loop_s_per_iter'] * iters + base(t)['startup_s']) / 60:.0f} min"
+                 for t in plan.trains) + "."]
     return iters, "\n".join(lines)
+
+
+def _planned_iters(out: Path, iters: int, forced: bool) -> int:
+    """The iterations per run fixed by the first full call under OUT (plan.json), so that a
+    resumed benchmark trains every run alike even if the schedule's inputs moved."""
+    path = out / "plan.json"
+    if path.exists():
+        had = int(json.loads(path.read_text())["iterations_per_run"])
+        if forced and had != iters:
+            raise ValueError(f"{out} was planned with {had} iterations per run (plan.json); "
+                             f"--iters {iters} would train its runs unlike each other")
+        return had
+    path.write_text(json.dumps({"iterations_per_run": iters}, indent=1))
+    return iters
+
+
+def _legs(out: Path, leg: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every call of the full run under OUT (start, wall, complete): the benchmark's wall time
+    is their sum."""
+    path = out / "legs.json"
+    legs = json.loads(path.read_text()) if path.exists() else []
+    legs.append(leg)
+    path.write_text(json.dumps(legs, indent=1))
+    return legs
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    t0 = time.perf_counter()
+    deadline = None if args.time_budget is None else time.monotonic() + 60 * args.time_budget
+    started = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     args.out.mkdir(parents=True, exist_ok=True)
     data = args.data or args.out / "data"
-    max_frames = args.max_frames or (3 if args.quick else 150)
+    max_frames = args.max_frames or (3 if args.quick else None)
+    stride = args.frame_stride or (1 if args.quick else 5)
+    try:
+        data_info = ({} if args.schedule else
+                     ensure_data(data, args.quick, args.recipe, args.scenarios, args.frames))
+    except RuntimeError as exc:
+        print(f"v2x-ahd-benchmark: {exc}", file=sys.stderr)
+        return 2
+    n_eval = count_eval_samples(test_bags(data), stride) if test_bags(data) else 0
+    if max_frames:
+        n_eval = min(n_eval, max_frames)
     if args.schedule:
         path = args.out / "measure.json"
         if not path.exists():
             print(f"v2x-ahd-benchmark: {path} missing: run --measure N first", file=sys.stderr)
             return 2
-        iters, text = schedule(json.loads(path.read_text()), max_frames, BUDGET_S)
+        iters, text = schedule(json.loads(path.read_text()), n_eval, BUDGET_S)
         print(text)
         return 0
-    t0 = time.perf_counter()
-    try:
-        data_info = ensure_data(data, args.quick, args.recipe, args.scenarios, args.frames)
-    except RuntimeError as exc:
-        print(f"v2x-ahd-benchmark: {exc}", file=sys.stderr)
-        return 2
     if args.measure:
         measure(args, data)
         return 0
     sched_text = ""
     iters = args.iters or (2 if args.quick else None)
+    measured_path = args.measured or args.out / "measure.json"
     if iters is None:
-        path = args.out / "measure.json"
-        if not path.exists():
+        if not measured_path.exists():
             print("v2x-ahd-benchmark: the full run needs --iters N or OUT/measure.json "
                   "(run --measure N first)", file=sys.stderr)
             return 2
-        iters, sched_text = schedule(json.loads(path.read_text()), max_frames, BUDGET_S)
+        iters, sched_text = schedule(json.loads(measured_path.read_text()), n_eval, BUDGET_S)
+    elif measured_path.exists() and not args.quick:
+        _, sched_text = schedule(json.loads(measured_path.read_text()), n_eval, BUDGET_S)
+    try:
+        iters = iters if args.quick else _planned_iters(args.out, iters, bool(args.iters))
+    except ValueError as exc:
+        print(f"v2x-ahd-benchmark: {exc}", file=sys.stderr)
+        return 2
     device = args.device
     if device == "auto":
         import torch
@@ -147,20 +235,33 @@ def main(argv: list[str] | None = None) -> int:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     paper = args.paper or (device == "cuda" and not args.quick)
     plan = build_plan(quick=args.quick, paper=paper)
-    if args.measured and not sched_text:
-        _, sched_text = schedule(json.loads(args.measured.read_text()), 150, BUDGET_S)
     # --max-iters ends every run; the epoch count only has to be large enough.
     epochs = 1 if args.quick else 1000
     results = run_plan(plan, data, args.out, epochs=epochs, max_iters=iters,
                        threads=args.threads, device=device, max_frames=max_frames,
-                       latency_samples=args.latency_samples or (2 if args.quick else 20))
+                       latency_samples=args.latency_samples or (2 if args.quick else 20),
+                       frame_stride=stride, protocol=args.protocol, jobs=args.jobs,
+                       deadline=deadline)
+    wall = round(time.perf_counter() - t0, 1)
+    legs = _legs(args.out, {"started": started, "wall_s": wall,
+                            "complete": results["complete"], **results["progress"]})
+    if not results["complete"]:
+        p = results["progress"]
+        print(f"v2x-ahd-benchmark: time budget reached after {wall:.0f} s: "
+              f"{p['trains_done']}/{p['trains']} training runs"
+              + (f", {p['evals_done']}/{p['evals']} evaluations" if "evals" in p else "")
+              + " done; run the same command again to continue", file=sys.stderr)
+        return EXIT_INCOMPLETE
+    measured = json.loads(measured_path.read_text()) if measured_path.exists() else None
     results.update({
         "quick": args.quick, "machine": machine(), "data": data_info,
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "command": "v2x-ahd-benchmark " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "iterations_per_run": iters, "max_frames": max_frames, "paper_config": paper,
-        "wall_s": round(time.perf_counter() - t0, 1), "schedule": sched_text,
-        "measured": json.loads(args.measured.read_text()) if args.measured else None})
+        "iterations_per_run": iters, "max_frames": max_frames, "frame_stride": stride,
+        "protocol": args.protocol, "jobs": args.jobs, "paper_config": paper,
+        "eval_samples": n_eval, "wall_s": wall, "legs": legs,
+        "total_wall_s": round(sum(leg["wall_s"] for leg in legs), 1),
+        "schedule": sched_text, "measured": measured if not args.quick else None})
     from .report import write_report
 
     docs = args.docs or (args.out if args.quick else ROOT / "docs")

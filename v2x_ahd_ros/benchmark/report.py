@@ -21,8 +21,9 @@ def table2(results: dict[str, Any]) -> list[str]:
     ev = _by_id(results)
     lat = results.get("latency", {})
     lines = ["| method | backbone | AP@0.5 per_frame | AP@0.7 per_frame | AP@0.5 global | "
-             "AP@0.7 global | test-time params | bytes/message | CPU ms/frame (cpu time) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "AP@0.7 global | truck+bus recall@0.5 | test-time params | bytes/message | "
+             "CPU ms/frame (cpu time) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for suffix, bb in (("", "Spare Pillar"), ("_pointpillar", "PointPillar")):
         for method, (_, _, label) in METHODS.items():
             e = ev.get(method + suffix)
@@ -33,9 +34,20 @@ def table2(results: dict[str, Any]) -> list[str]:
             lines.append(
                 f"| {label} | {bb} | {_ap(e, '0.5', 'per_frame')} | {_ap(e, '0.7', 'per_frame')}"
                 f" | {_ap(e, '0.5', 'global_sort')} | {_ap(e, '0.7', 'global_sort')} | "
+                f"{_large_recall(e)} | "
                 f"{e['test_time_params']:,} | {'-' if b is None else f'{b:,.0f}'} | "
                 f"{lt.get('wall_ms', float('nan')):.1f} ({lt.get('cpu_ms', float('nan')):.1f}) |")
     return lines
+
+
+def _large_recall(e: dict[str, Any]) -> str:
+    """Recall@0.5 of trucks and buses together (the v2 protocol's large vehicles)."""
+    per = e.get("recall_per_class") or {}
+    big = [v for c, v in per.items() if c in ("truck", "bus")]
+    n = sum(v["gt"] for v in big)
+    if not n:
+        return "-"
+    return f"{sum(v['recall_0.5'] * v['gt'] for v in big) / n:.3f} ({n} GT)"
 
 
 def table3(results: dict[str, Any]) -> list[str]:
@@ -116,7 +128,16 @@ def write_report(results: dict[str, Any], md_path: Path, json_path: Path,
     head += [f"Written by `{results['command']}` on {results['date']} "
              f"({m['platform']}, {m['cpu_count']} CPUs, torch {m['torch']}, "
              f"cuda {m['cuda']}, load average {m.get('loadavg_1min', '?')}); "
-             f"total wall time {results['wall_s']:.0f} s.", "",
+             f"total wall time {results.get('total_wall_s', results['wall_s']):.0f} s"
+             f" over {len(results.get('legs', [])) or 1} call(s)"
+             f" with {results.get('jobs', 1)} process(es) side by side.", "",
+             f"Evaluation: the test split, every {results.get('frame_stride', 1)}-th frame of "
+             f"every scenario with each vehicle as the ego "
+             f"({results.get('eval_samples', '?')} samples"
+             + (f", at most {results['max_frames']}" if results.get("max_frames") else "")
+             + f"), protocol `{results.get('protocol', 'opencood')}` of `v2x-ahd-eval`"
+             " (v2: cars, vans, trucks and buses are GT; pedestrians and cyclists don't care; "
+             "the ego's own car is not GT).", "",
              f"Data: `{results['data']['command']}` "
              f"({'reused' if results['data']['reused'] else 'generated'}, "
              f"{results['data']['scenarios']}).", ""]
@@ -142,10 +163,11 @@ def write_report(results: dict[str, Any], md_path: Path, json_path: Path,
             "earlier, their delay passed to the model (read by V2X-ViT).", "",
             *robustness(results), "",
             "## Fig. 6: parameters vs AP", "", f"![Fig. 6]({png_path.name})", "",
-            "## Runs", "", "| run | iterations | wall s | CPU s/iter | command |",
-            "|---|---|---|---|---|"]
+            "## Runs", "", "| run | iterations | wall s | s/iter (loop) | CPU s/iter | command |",
+            "|---|---|---|---|---|---|"]
     for t in results["trains"].values():
-        body.append(f"| {t['id']} | {t['iterations']} | {t['wall_s']} | {t['cpu_s_per_iter']} "
+        body.append(f"| {t['id']} | {t['iterations']} | {t['wall_s']} | "
+                    f"{t.get('loop_s_per_iter', '-')} | {t['cpu_s_per_iter']} "
                     f"| `{t['command']}` |")
     body += ["", "Evaluation commands (reproduce a clean row with `v2x-ahd-eval`):", ""]
     for e in results["evals"]:
@@ -153,9 +175,9 @@ def write_report(results: dict[str, Any], md_path: Path, json_path: Path,
             body.append(f"- {e['id']}: `{e['eval_command']}`")
     if results.get("schedule"):
         body += ["", "## Budget (full CPU benchmark: 8 hours of this machine)", "",
-                 "Training cost per configuration measured with `v2x-ahd-benchmark --measure 8` "
-                 "(compact config, real benchmark scenes, batch 2, one thread, process CPU "
-                 "seconds per iteration including start-up; every run trains the student and the "
-                 "jointly trained teacher). The schedule gives every run the same number of "
-                 "iterations:", "", results["schedule"]]
+                 "Training cost per configuration measured with `v2x-ahd-benchmark --measure N "
+                 "--jobs J` (the benchmark's own configs and train split, batch 2, J one-thread "
+                 "runs side by side as in the full run, wall seconds per iteration of the "
+                 "training loop and start-up per run). The schedule gives every run the same "
+                 "number of iterations:", "", results["schedule"]]
     md_path.write_text("\n".join(head + body) + "\n")

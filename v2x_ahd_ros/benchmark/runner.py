@@ -88,10 +88,37 @@ def ensure_data(data: Path, quick: bool, recipe: str | None = None,
             "scenarios": {s: len(v) for s, v in splits.items()}}
 
 
+def test_bags(data: Path) -> list[Path]:
+    return sorted(p for p in (data / "test").glob("*") if (p / "metadata.yaml").exists())
+
+
+def count_eval_samples(bags: Sequence[Path], frame_stride: int) -> int:
+    """Test samples of one evaluation (every vehicle as the ego on every ``frame_stride``-th
+    frame), from the bags' metadata and agent lists; an estimate for the schedule (a frame
+    where an ego has no pose is not scored)."""
+    import math
+
+    import yaml
+
+    from ..bag.layout import AGENT_VEHICLE
+    from ..bag.reader import BagReader
+
+    n = 0
+    for bag in bags:
+        meta = yaml.safe_load((bag / "metadata.yaml").read_text())
+        counts = {t["topic_metadata"]["name"]: t["message_count"]
+                  for t in meta["rosbag2_bagfile_information"]["topics_with_message_count"]}
+        for a in BagReader(bag).agents:
+            if a.agent_type == AGENT_VEHICLE:
+                n += math.ceil(counts.get(a.points_topic, 0) / frame_stride)
+    return n
+
+
 # -- training -------------------------------------------------------------------------------
 def train_argv(run: TrainRun, data: Path, out: Path, epochs: int, max_iters: int | None,
-               threads: int, device: str) -> list[str]:
-    # No --val: the benchmark scores every checkpoint on the test split itself.
+               threads: int, device: str, time_budget_min: float | None = None) -> list[str]:
+    # No --val: the benchmark scores every checkpoint on the test split itself. A run that an
+    # earlier call left unfinished (last.pt, no run.json) resumes from its last.pt.
     argv = ["--config", run.config, "--data", str(data / "train"),
             "--out", str(out), "--epochs", str(epochs), "--no-progress", "--device", device,
             "--threads", str(threads)]
@@ -99,35 +126,141 @@ def train_argv(run: TrainRun, data: Path, out: Path, epochs: int, max_iters: int
         argv += ["--max-iters", str(max_iters)]
     for k, v in run.overrides.items():
         argv += ["--set", f"{k}={json.dumps(v, separators=(',', ':'))}"]
+    if (out / "last.pt").exists() and not (out / "run.json").exists():
+        argv += ["--resume", str(out / "last.pt")]
+    if time_budget_min is not None:
+        argv += ["--time-budget", f"{max(time_budget_min, 0.05):.2f}"]
     return argv
 
 
+def _done_info(out: Path) -> dict[str, Any] | None:
+    done = out / "run.json"
+    if done.exists() and (out / "last.pt").exists():
+        return {**json.loads(done.read_text()), "skipped": True}
+    return None
+
+
+def _finish(run: TrainRun, out: Path, argv: list[str], max_iters: int | None,
+            wall_s: float, cpu_s: float) -> dict[str, Any]:
+    """Record a finished run (``run.json``); a run stopped early (time budget, signal) stays
+    unfinished and resumes next time."""
+    summary = json.loads((out / "summary.json").read_text())
+    argv = list(argv)
+    if "--resume" in argv:                  # the command of the run, not of this leg of it
+        i = argv.index("--resume")
+        del argv[i:i + 2]
+    if "--time-budget" in argv:
+        i = argv.index("--time-budget")
+        del argv[i:i + 2]
+    prev = {}
+    if (out / "partial.json").exists():     # earlier legs of a resumed run
+        prev = json.loads((out / "partial.json").read_text())
+    wall_s += prev.get("wall_s", 0.0)
+    cpu_s += prev.get("cpu_s", 0.0)
+    info = {"id": run.id, "command": "python -m v2x_ahd_ros.train.cli " + shlex.join(argv),
+            "wall_s": round(wall_s, 2), "cpu_s": round(cpu_s, 2),
+            "legs": prev.get("legs", 0) + 1,
+            "iterations": summary["iterations"], "epochs_done": summary["epochs_done"],
+            # the training loop alone (the trainer's own clock, every leg): no start-up
+            "loop_wall_s": summary["wall_time_s"],
+            "checkpoint": str(out / "last.pt"), "skipped": False}
+    info["loop_s_per_iter"] = round(info["loop_wall_s"] / max(1, info["iterations"]), 3)
+    info["cpu_s_per_iter"] = round(info["cpu_s"] / max(1, info["iterations"]), 3)
+    info["wall_s_per_iter"] = round(info["wall_s"] / max(1, info["iterations"]), 3)
+    if max_iters is not None and summary["iterations"] < max_iters:
+        (out / "partial.json").write_text(json.dumps(
+            {"wall_s": wall_s, "cpu_s": cpu_s, "legs": info["legs"]}, indent=1))
+        info["finished"] = False
+        return info
+    info["finished"] = True
+    (out / "run.json").write_text(json.dumps(info, indent=1))
+    (out / "partial.json").unlink(missing_ok=True)
+    return info
+
+
 def run_training(run: TrainRun, data: Path, out_root: Path, epochs: int,
-                 max_iters: int | None, threads: int, device: str) -> dict[str, Any]:
-    """Train one run (in this process, the same code as ``v2x-ahd-train``) unless done."""
+                 max_iters: int | None, threads: int, device: str,
+                 time_budget_min: float | None = None) -> dict[str, Any]:
+    """Train one run in this process (the same code as ``v2x-ahd-train``) unless done.
+    CPU seconds are this process's (the loader worker's are not counted)."""
     from ..train.cli import main as train_main
 
     out = out_root / "runs" / run.id
-    done = out / "run.json"
-    if done.exists() and (out / "last.pt").exists():
-        info = json.loads(done.read_text())
-        info["skipped"] = True
+    info = _done_info(out)
+    if info is not None:
         return info
-    argv = train_argv(run, data, out, epochs, max_iters, threads, device)
+    argv = train_argv(run, data, out, epochs, max_iters, threads, device, time_budget_min)
     t0, c0 = time.perf_counter(), time.process_time()
     rc = train_main(argv)
     if rc != 0:
         raise RuntimeError(f"training run {run.id} failed (rc {rc}): v2x-ahd-train "
                            + " ".join(argv))
-    summary = json.loads((out / "summary.json").read_text())
-    info = {"id": run.id, "command": "python -m v2x_ahd_ros.train.cli " + shlex.join(argv),
-            "wall_s": round(time.perf_counter() - t0, 2),
-            "cpu_s": round(time.process_time() - c0, 2),
-            "iterations": summary["iterations"], "epochs_done": summary["epochs_done"],
-            "checkpoint": str(out / "last.pt"), "skipped": False}
-    info["cpu_s_per_iter"] = round(info["cpu_s"] / max(1, info["iterations"]), 3)
-    done.write_text(json.dumps(info, indent=1))
-    return info
+    return _finish(run, out, argv, max_iters, time.perf_counter() - t0,
+                   time.process_time() - c0)
+
+
+def run_trainings(runs: Sequence[TrainRun], data: Path, out_root: Path, epochs: int,
+                  max_iters: int | None, device: str, jobs: int,
+                  deadline: float | None = None) -> dict[str, dict[str, Any]]:
+    """Train ``runs`` in ``jobs`` parallel ``v2x-ahd-train`` processes of one thread each.
+
+    Each process's log goes to ``OUT/runs/<id>/train.log``; its CPU seconds (wait4: the
+    process and its loader worker) and wall seconds go to run.json. A run that fails raises
+    once the others have ended; with a ``deadline`` (time.monotonic) every process gets the
+    time left as ``--time-budget`` and no run starts after it."""
+    results: dict[str, dict[str, Any]] = {}
+    todo: deque[TrainRun] = deque()
+    for run in runs:
+        info = _done_info(out_root / "runs" / run.id)
+        if info is None:
+            todo.append(run)
+        else:
+            results[run.id] = info
+    active: dict[int, tuple[TrainRun, list[str], float, Any]] = {}
+    failed: list[str] = []
+    try:
+        while todo or active:
+            while todo and len(active) < jobs and not (
+                    deadline is not None and time.monotonic() >= deadline - 30):
+                run = todo.popleft()
+                out = out_root / "runs" / run.id
+                out.mkdir(parents=True, exist_ok=True)
+                left = None if deadline is None else (deadline - time.monotonic()) / 60.0
+                argv = train_argv(run, data, out, epochs, max_iters, 1, device, left)
+                logf = (out / "train.log").open("a")
+                proc = subprocess.Popen([sys.executable, "-m", "v2x_ahd_ros.train.cli", *argv],
+                                        stdout=logf, stderr=subprocess.STDOUT,
+                                        env={**os.environ, "OMP_NUM_THREADS": "1"})
+                logf.close()
+                log.info("train %s (pid %d)", run.id, proc.pid)
+                active[proc.pid] = (run, argv, time.perf_counter(), proc)
+            if not active:
+                break                                   # the deadline came first
+            ended = []
+            for pid in active:            # our children only (wait4: their own rusage)
+                got, status, ru = os.wait4(pid, os.WNOHANG)
+                if got == pid:
+                    ended.append((pid, status, ru))
+            if not ended:
+                time.sleep(0.5)
+                continue
+            for pid, status, ru in ended:
+                run, argv, t0, proc = active.pop(pid)
+                proc.returncode = os.waitstatus_to_exitcode(status)   # reaped: Popen knows
+                if proc.returncode != 0:
+                    failed.append(f"{run.id} (rc {proc.returncode}, log "
+                                  f"{out_root / 'runs' / run.id / 'train.log'})")
+                    continue
+                results[run.id] = _finish(run, out_root / "runs" / run.id, argv, max_iters,
+                                          time.perf_counter() - t0, ru.ru_utime + ru.ru_stime)
+    finally:
+        for _, _, _, proc in active.values():          # interrupted: the children save last.pt
+            proc.terminate()
+        for _, _, _, proc in active.values():
+            proc.wait()
+    if failed:
+        raise RuntimeError("training run(s) failed: " + "; ".join(failed))
+    return results
 
 
 # -- evaluation conditions ------------------------------------------------------------------
@@ -165,8 +298,8 @@ def with_pose_noise(sample: Any, rng: np.random.Generator, sigma_xy: float,
     return dataclasses.replace(sample, T_ego_agent=T, fused=np.concatenate(fused))
 
 
-def delayed_samples(bags: Sequence[Path], cfg: Any, k: int, egos: str) -> Iterator[
-        tuple[Any, np.ndarray]]:
+def delayed_samples(bags: Sequence[Path], cfg: Any, k: int, egos: str,
+                    keep_ego_box: bool = True) -> Iterator[tuple[Any, np.ndarray]]:
     """(CoopSample, time delays (A,) s) with every non-ego agent k sweeps late."""
     from ..bag.reader import BagReader
     from ..data.view import build_sample, delayed_frame, select_egos
@@ -183,7 +316,7 @@ def delayed_samples(bags: Sequence[Path], cfg: Any, k: int, egos: str) -> Iterat
             for ego in select_egos(reader.agents, present, egos):
                 merged = delayed_frame(frame, ego, {n: old for n in {*old.clouds, *old.poses}})
                 s = build_sample(merged, reader.agents, ego, cfg.grid, cfg.data.comm_range,
-                                 cfg.data.max_agents, reader.name)
+                                 cfg.data.max_agents, reader.name, keep_ego_box=keep_ego_box)
                 if s is None:
                     continue
                 delay = np.array([0.0] + [(frame.stamp_ns - old.stamp_ns) * 1e-9] *
@@ -192,16 +325,17 @@ def delayed_samples(bags: Sequence[Path], cfg: Any, k: int, egos: str) -> Iterat
 
 
 def condition_samples(bags: Sequence[Path], cfg: Any, cond: tuple[str, float, float, int],
-                      egos: str, seed: int = 0) -> Iterator[tuple[Any, np.ndarray]]:
+                      egos: str, seed: int = 0, keep_ego_box: bool = True
+                      ) -> Iterator[tuple[Any, np.ndarray]]:
     from ..data.view import iter_samples
 
     _, sxy, syaw, k = cond
     if k > 0:
-        yield from delayed_samples(bags, cfg, k, egos)
+        yield from delayed_samples(bags, cfg, k, egos, keep_ego_box)
         return
     rng = np.random.default_rng(seed)
     for s in iter_samples([str(b) for b in bags], cfg.grid, cfg.data.comm_range, egos,
-                          cfg.data.max_agents):
+                          cfg.data.max_agents, keep_ego_box=keep_ego_box):
         yield with_pose_noise(s, rng, sxy, syaw), np.zeros(len(s.agents), np.float32)
 
 
@@ -271,21 +405,36 @@ CACHE_MAX_FRAMES = 50     # small evaluations (--quick) keep their samples in me
 
 
 def eval_samples(bags: Sequence[Path], cfg: Any, cond: tuple[str, float, float, int],
-                 egos: str, max_frames: int | None) -> list[tuple[Any, np.ndarray]] | Any:
+                 egos: str, max_frames: int | None, frame_stride: int = 1,
+                 protocol: str = "v2") -> list[tuple[Any, np.ndarray]] | Any:
+    """The test samples of one condition: every ``frame_stride``-th frame of every test
+    scenario (each with all its egos), at most ``max_frames`` samples."""
+    from ..data.view import every_kth_frame
+    from ..eval.evaluator import PROTOCOLS
+
     key = (tuple(map(str, bags)), cfg.grid, cfg.data.comm_range, cfg.data.max_agents, cond,
-           egos, max_frames)
+           egos, max_frames, frame_stride, protocol)
     if key in _SAMPLE_CACHE:
         return _SAMPLE_CACHE[key]
-    it = itertools.islice(condition_samples(bags, cfg, cond, egos), max_frames)
+    it = condition_samples(bags, cfg, cond, egos,
+                           keep_ego_box=PROTOCOLS[protocol].ego_box_is_gt)
+    it = itertools.islice(every_kth_frame(it, frame_stride, key=lambda t: t[0]), max_frames)
     if max_frames is None or max_frames > CACHE_MAX_FRAMES:
         return it
     _SAMPLE_CACHE[key] = list(it)
     return _SAMPLE_CACHE[key]
 
 
+def eval_path(out_root: Path, ev: EvalRun) -> Path:
+    return out_root / "evals" / f"{ev.id.replace(':', '_').replace('+', 'plus_')}.json"
+
+
 def run_eval(ev: EvalRun, ckpt: Path, data: Path, out_root: Path, max_frames: int | None,
-             egos: str = "vehicles") -> dict[str, Any]:
-    """AP@0.5/0.7 (both sort modes) of one checkpoint + strategy + condition on the test split."""
+             egos: str = "vehicles", frame_stride: int = 1,
+             protocol: str = "v2") -> dict[str, Any]:
+    """AP@0.5/0.7 (both sort modes) and recall per class of one checkpoint + strategy +
+    condition on the test split, under the evaluator's ``protocol`` (v2: trucks and buses are
+    GT, pedestrians and cyclists don't care, the ego's own car is not GT)."""
     import torch
 
     from ..data.dataset import collate
@@ -293,46 +442,59 @@ def run_eval(ev: EvalRun, ckpt: Path, data: Path, out_root: Path, max_frames: in
     from ..eval.evaluator import evaluate
     from ..model.checkpoint import load_checkpoint
 
-    path = out_root / "evals" / f"{ev.id.replace(':', '_').replace('+', 'plus_')}.json"
+    path = eval_path(out_root, ev)
     if path.exists():
         return {**json.loads(path.read_text()), "skipped": True}
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     model, cfg, info = load_checkpoint(ckpt)
     model.eval()
     eval_range = cfg.grid.as_array()
-    bags = sorted(p for p in (data / "test").glob("*") if (p / "metadata.yaml").exists())
+    bags = test_bags(data)
     frames, nbytes, n_agents = [], [], []
-    samples = eval_samples(bags, cfg, ev.condition, egos, max_frames)
+    samples = eval_samples(bags, cfg, ev.condition, egos, max_frames, frame_stride, protocol)
     with torch.no_grad():
         for sample, delay in samples:
             batch = collate([sample])
             det = detect(model, batch, ev.strategy, delay)[0]
             frames.append(make_frame(det.boxes.double().numpy(), det.scores.numpy(),
                                      sample.gt_boxes, sample.gt_ids, eval_range,
-                                     f"{sample.scenario}:{sample.ego}@{sample.stamp_ns}"))
+                                     f"{sample.scenario}:{sample.ego}@{sample.stamp_ns}",
+                                     protocol=protocol, gt_classes=sample.gt_classes,
+                                     dontcare_boxes=sample.dontcare_boxes,
+                                     ego_box=sample.ego_box))
             n_agents.append(len(sample.agents))
             if ev.condition[0] == "clean":
                 nbytes.append(message_bytes(model, batch, ev.strategy))
-    report = evaluate(frames, (0.5, 0.7))
+    report = evaluate(frames, (0.5, 0.7), protocol=protocol)
     res = {"id": ev.id, "train": ev.train, "method": ev.method, "backbone": ev.backbone,
            "strategy": ev.strategy, "condition": ev.condition[0], "tables": list(ev.tables),
-           "checkpoint": str(ckpt), "model_id": info["model_id"],
+           "checkpoint": str(ckpt), "model_id": info["model_id"], "protocol": protocol,
            "ap": {sort: {str(t): round(report.ap(t, sort), 4) for t in (0.5, 0.7)}
                   for sort in ("per_frame", "global_sort")},
+           "recall_per_class": _recall_per_class(report), "predictions_on_ego": report.n_on_ego,
            "frames": report.n_frames, "gt": report.n_gt, "predictions": report.n_pred,
            "mean_agents": float(np.mean(n_agents)) if n_agents else 0.0,
            "bytes_per_message": round(float(np.mean(nbytes)), 1) if nbytes else None,
            "test_time_params": test_time_params(model, ev.strategy),
            "eval_command": (f"python -m v2x_ahd_ros.eval.cli --checkpoint {ckpt} --bags "
                             f"{' '.join(str(b) for b in bags)} --fusion-mode {ev.strategy} "
+                            f"--protocol {protocol} "
                             f"--eval-range {' '.join(f'{v:g}' for v in eval_range)}"
+                            + (f" --frame-stride {frame_stride}" if frame_stride > 1 else "")
                             + (f" --max-frames {max_frames}" if max_frames else "")),
-           "wall_s": round(time.perf_counter() - t0, 2), "skipped": False}
+           "wall_s": round(time.perf_counter() - t0, 2),
+           "cpu_s": round(time.process_time() - c0, 2), "skipped": False}
     if ev.condition[0] != "clean":
         res["eval_command"] += "  # + condition " + ev.condition[0] + " (v2x-ahd-benchmark only)"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(res, indent=1))
     return res
+
+
+def _recall_per_class(report: Any) -> dict[str, dict[str, float]]:
+    """GT count and recall@0.5 per GT class (car, van, truck, bus), as the evaluator prints."""
+    return {c: {"gt": v["gt"], "recall_0.5": round(report.class_recall(c, 0.5), 4)}
+            for c, v in report.per_class.items()}
 
 
 def measure_latency(items: Sequence[tuple[str, Path, str]], data: Path, n_samples: int,
@@ -372,28 +534,91 @@ def measure_latency(items: Sequence[tuple[str, Path, str]], data: Path, n_sample
             for n in models}
 
 
+def _eval_worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def run_plan(plan: Plan, data: Path, out: Path, *, epochs: int,
              max_iters: int | None, threads: int, device: str, max_frames: int | None,
-             latency_samples: int) -> dict[str, Any]:
-    trains = {}
-    for tid, run in plan.trains.items():
-        log.info("train %s", tid)
-        trains[tid] = run_training(run, data, out, epochs, max_iters, threads, device)
-    evals: list[dict[str, Any]] = []
+             latency_samples: int, frame_stride: int = 1, protocol: str = "v2",
+             jobs: int = 1, deadline: float | None = None) -> dict[str, Any]:
+    """Every training run, then every evaluation, then the side-by-side latency.
+
+    ``jobs`` 1 runs everything in this process (``threads`` threads); more runs that many
+    one-thread training processes, then that many one-thread evaluation processes. With a
+    ``deadline`` (time.monotonic) nothing starts after it and the result has
+    ``complete: False``: the same call later resumes (unfinished runs from their last.pt)."""
+    def late() -> bool:
+        return deadline is not None and time.monotonic() >= deadline
+
+    if jobs <= 1:
+        trains = {}
+        for tid, run in plan.trains.items():
+            if late() and _done_info(out / "runs" / tid) is None:
+                continue
+            log.info("train %s", tid)
+            left = None if deadline is None else (deadline - time.monotonic()) / 60.0
+            trains[tid] = run_training(run, data, out, epochs, max_iters, threads, device, left)
+    else:
+        trains = run_trainings(list(plan.trains.values()), data, out, epochs, max_iters,
+                               device, jobs, deadline)
+    finished = {t for t, i in trains.items() if i.get("finished", True)}
+    progress = {"trains_done": len(finished), "trains": len(plan.trains)}
+    if len(finished) < len(plan.trains):
+        return {"complete": False, "trains": trains, "progress": progress}
+
+    # Evaluations: one per (checkpoint, strategy, condition); the rows that share one copy it.
+    unique: dict[tuple[str, str, str], EvalRun] = {}
+    for ev in plan.evals:
+        unique.setdefault((ev.train, ev.strategy, ev.condition[0]), ev)
     done: dict[tuple[str, str, str], dict[str, Any]] = {}
+
+    def args_of(ev: EvalRun) -> tuple[Any, ...]:
+        return (ev, Path(trains[ev.train]["checkpoint"]), data, out, max_frames, "vehicles",
+                frame_stride, protocol)
+
+    if jobs <= 1:
+        for key, ev in unique.items():
+            if late() and not eval_path(out, ev).exists():
+                continue
+            log.info("eval %s", ev.id)
+            done[key] = run_eval(*args_of(ev))
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+        pending = deque(unique.items())
+        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"),
+                                 initializer=_eval_worker_init) as pool:
+            running: dict[Any, tuple[str, str, str]] = {}
+            while pending or running:
+                while pending and len(running) < jobs:
+                    key, ev = pending.popleft()
+                    if eval_path(out, ev).exists():
+                        done[key] = run_eval(*args_of(ev))        # reads the stored result
+                    elif not late():
+                        running[pool.submit(run_eval, *args_of(ev))] = key
+                if not running:
+                    break
+                ended, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in ended:
+                    done[running.pop(fut)] = fut.result()
+    progress.update(evals_done=len(done), evals=len(unique))
+    if len(done) < len(unique):
+        return {"complete": False, "trains": trains, "progress": progress}
+    evals: list[dict[str, Any]] = []
     for ev in plan.evals:
         key = (ev.train, ev.strategy, ev.condition[0])
-        if key in done:          # same checkpoint, strategy and condition: the same numbers
-            evals.append({**done[key], "id": ev.id, "method": ev.method,
-                          "backbone": ev.backbone, "tables": list(ev.tables), "same_as":
-                          done[key]["id"]})
-            continue
-        log.info("eval %s", ev.id)
-        res = run_eval(ev, Path(trains[ev.train]["checkpoint"]), data, out, max_frames)
-        done[key] = res
+        res = done[key]
+        if res["id"] != ev.id:   # same checkpoint, strategy and condition: the same numbers
+            res = {**res, "id": ev.id, "method": ev.method, "backbone": ev.backbone,
+                   "tables": list(ev.tables), "same_as": res["id"]}
         evals.append(res)
     lat_items = [(e.method + ("" if e.backbone == "spare_pillar" else "_pointpillar"),
                   Path(trains[e.train]["checkpoint"]), e.strategy)
                  for e in plan.evals if "table2" in e.tables]
     latency = measure_latency(lat_items, data, latency_samples)
-    return {"trains": trains, "evals": evals, "latency": latency}
+    return {"complete": True, "trains": trains, "evals": evals, "latency": latency,
+            "progress": progress}

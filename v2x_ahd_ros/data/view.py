@@ -28,9 +28,10 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -41,9 +42,11 @@ from v2x_ahd_ros.geometry import inv_se3, points_in_boxes, transform_boxes
 from v2x_ahd_ros.model.ego_footprint import ego_box_index
 
 __all__ = ["NON_VEHICLE_CLASSES", "CoopSample", "EgoSpec", "FrameIndex", "FrameKey",
-           "build_sample", "delayed_frame", "ego_box_index", "iter_samples", "select_egos"]
+           "build_sample", "delayed_frame", "ego_box_index", "every_kth_frame", "iter_samples",
+           "select_egos"]
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 EgoSpec = str | Sequence[str]   # "vehicles" | "all" | "first" | explicit agent names
 # Classes the model does not detect (never targets; "don't care" in evaluation).
@@ -210,6 +213,24 @@ def iter_samples(bag_paths: Iterable[str | Path] | str | Path, grid: GridSpec,
         if n == 0:
             log.warning("%s: no training sample (egos=%r; reader problems: %s)", path, egos,
                         reader.stats.skipped())
+
+
+def every_kth_frame(items: Iterable[T], k: int,
+                    key: Callable[[T], CoopSample] | None = None) -> Iterator[T]:
+    """Items of every k-th frame (distinct stamp) of each scenario, every ego of a kept frame,
+    in stream order; the first frame is kept. ``key`` picks the sample of an item (e.g. of a
+    (sample, delays) pair)."""
+    if k < 1:
+        raise ValueError(f"frame stride {k} must be >= 1")
+    seen: dict[str, tuple[int, int]] = {}          # scenario -> (last stamp, frames before it)
+    for item in items:
+        s = key(item) if key is not None else item
+        last, n = seen.get(s.scenario, (None, -1))
+        if last != s.stamp_ns:
+            last, n = s.stamp_ns, n + 1
+            seen[s.scenario] = (last, n)
+        if n % k == 0:
+            yield item
 
 
 @dataclass(frozen=True)

@@ -151,18 +151,6 @@ def detection_bag_frames(path: str | Path, egos: Sequence[str] | None,
 # -- (b) a checkpoint on bags ----------------------------------------------------------------
 
 
-def _every_kth_frame(samples: Iterator[Any], k: int) -> Iterator[Any]:
-    """Samples of every k-th frame (distinct stamp) of each scenario, in stream order."""
-    seen: dict[str, tuple[int, int]] = {}          # scenario -> (last stamp, frames before it)
-    for s in samples:
-        last, n = seen.get(s.scenario, (None, -1))
-        if last != s.stamp_ns:
-            last, n = s.stamp_ns, n + 1
-            seen[s.scenario] = (last, n)
-        if n % k == 0:
-            yield s
-
-
 def checkpoint_frames(checkpoint: str | Path, bags: Sequence[str | Path],
                       eval_range: Sequence[float], fusion_mode: str = "intermediate",
                       egos: Any = "vehicles", device: str = "cpu",
@@ -173,7 +161,7 @@ def checkpoint_frames(checkpoint: str | Path, bags: Sequence[str | Path],
     scores every k-th frame of each bag (every ego of it), the first one included."""
     import torch
 
-    from ..data.view import iter_samples
+    from ..data.view import every_kth_frame, iter_samples
     from ..model.checkpoint import load_checkpoint
     from ..model.inference import predict_samples
 
@@ -185,7 +173,7 @@ def checkpoint_frames(checkpoint: str | Path, bags: Sequence[str | Path],
     if frame_stride < 1:
         raise ValueError(f"frame_stride {frame_stride} must be >= 1")
     if frame_stride > 1:
-        samples = _every_kth_frame(samples, frame_stride)
+        samples = every_kth_frame(samples, frame_stride)
     # Cut the samples, not the detections: no model run for a sample that is not scored.
     samples = itertools.islice(samples, max_frames)
     for sample, det in predict_samples(model, samples, fusion_mode, device):
