@@ -13,7 +13,7 @@ import pytest
 from v2x_ahd_ros.benchmark.cli import main as bench_main
 from v2x_ahd_ros.benchmark.cli import schedule
 from v2x_ahd_ros.benchmark.plan import METHODS, build_plan
-from v2x_ahd_ros.benchmark.runner import delayed_samples, with_pose_noise
+from v2x_ahd_ros.data.conditions import delayed_samples, with_pose_noise
 from v2x_ahd_ros.model.fusion import available_fusions
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -104,14 +104,48 @@ def test_latency_uses_older_sweeps_of_the_other_agents():
     from v2x_ahd_ros.config import load_config
 
     cfg = load_config(ROOT / "config/compact.yaml")
-    (s0, d0), = [x for _, x in zip(range(1), delayed_samples([SAMPLE], cfg, 0, "first"),
-                                   strict=False)]
-    (s2, d2), = [x for _, x in zip(range(1), delayed_samples([SAMPLE], cfg, 2, "first"),
-                                   strict=False)]
-    assert np.allclose(d0, 0.0)
+
+    def first(k):
+        return next(delayed_samples([SAMPLE], cfg.grid, cfg.data.comm_range,
+                                    cfg.data.max_agents, k, "first"))
+
+    s0, s2 = first(0), first(2)
+    assert np.allclose(s0.time_delay, 0.0)
+    d2 = s2.time_delay
     assert d2[0] == 0.0 and np.allclose(d2[1:], 0.2, atol=1e-3)     # 2 sweeps of 100 ms
     assert s2.ego == s0.ego and s2.stamp_ns > s0.stamp_ns
     assert not np.allclose(s2.T_ego_agent[1:], s0.T_ego_agent[1:])  # agents moved meanwhile
+
+
+def test_offline_intermediate_fusion_hands_the_delays_to_the_model(quick):
+    """V2X-ViT reads the time delays: the offline strategy (benchmark and v2x-ahd-eval) passes
+    a delayed sample's delays, so its output differs from the same sample at delay 0."""
+    import dataclasses
+
+    import torch
+
+    from v2x_ahd_ros.data.dataset import collate
+    from v2x_ahd_ros.model.checkpoint import load_checkpoint
+    from v2x_ahd_ros.strategy import get_strategy
+
+    out, _ = quick
+    model, cfg, _ = load_checkpoint(out / "runs/v2xvit/last.pt")
+    model.eval()
+    s = next(delayed_samples([SAMPLE], cfg.grid, cfg.data.comm_range, cfg.data.max_agents, 1,
+                             "first"))
+    assert len(s.agents) >= 2 and (s.time_delay[1:] > 0).all()
+    strategy = get_strategy("intermediate")
+    # Compare the raw head maps (a 2-iteration model's boxes may all fall below the threshold).
+    stages = model.ego_stages
+    model.ego_stages = lambda **kw: stages(with_postprocess=False)
+    with torch.no_grad():
+        late = strategy.detect_batch(model, collate([s])).cls
+        zero = strategy.detect_batch(model, collate([dataclasses.replace(
+            s, time_delay=np.zeros_like(s.time_delay))])).cls
+        none = strategy.detect_batch(model, collate([dataclasses.replace(
+            s, time_delay=None)])).cls
+    assert torch.equal(zero, none)
+    assert not torch.allclose(late, zero)
 
 
 def test_schedule_fits_eight_hours():
@@ -193,7 +227,7 @@ def test_eval_cli_reproduces_a_row(quick, tmp_path, capsys):
 
     out, _ = quick
     res = json.loads((out / "results.json").read_text())
-    for row in ("v2xvit", "late"):
+    for row in ("v2xvit", "late", "v2xvit@latency_100ms", "early@noise_0.2"):
         e = next(x for x in res["evals"] if x["id"] == row)
         argv = shlex.split(e["eval_command"].split("v2x_ahd_ros.eval.cli", 1)[1])
         assert eval_main(argv + ["--out-json", str(tmp_path / f"{row}.json")]) == 0

@@ -205,3 +205,14 @@ def test_frame_stride_keeps_every_kth_frame_with_all_its_egos():
     assert kept == [(scn, t, e) for scn in ("a", "b") for t in (0, 2, 4)
                     for e in ("cav_0", "cav_1")]
     assert len(list(every_kth_frame(iter(stream), 1))) == len(stream)
+
+
+def test_robustness_flags_need_a_checkpoint(tmp_path, capsys):
+    """--pose-noise / --latency-frames change how samples are built from the bags; recorded
+    detections cannot be re-made under them: a clear error, exit status 2."""
+    from v2x_ahd_ros.eval.cli import main
+
+    for flags in (["--latency-frames", "1"], ["--pose-noise", "0.2", "0.2"]):
+        assert main(["--detections-bag", str(tmp_path / "none"), *flags]) == 2
+        err = capsys.readouterr().err
+        assert "--pose-noise / --latency-frames" in err and "--checkpoint" in err

@@ -1,16 +1,13 @@
 """Run the plan: generate (or reuse) the splits, train every run, evaluate every evaluation.
 
-Resumable: a training run whose ``OUT/runs/<id>/run.json`` exists (written after a successful
-``v2x-ahd-train``) is skipped; an evaluation whose ``OUT/evals/<id>.json`` exists is read back.
-Every artifact stays under OUT: checkpoints, TensorBoard logs, train summaries, eval JSON.
+Resumable: a training run whose ``OUT/runs/<id>/run.json`` exists (written once it reached its
+iterations) is skipped; one with a last.pt and no run.json (time budget, signal) resumes from
+it; an evaluation whose ``OUT/evals/<id>.json`` exists is read back. Every artifact stays under
+OUT: checkpoints, TensorBoard logs, training logs, train summaries, eval JSON.
 
-Evaluation reads the test split through the training view (``data/view.py``) and the strategy's
-offline path; intermediate fusion passes the time delays to the model itself, so V2X-ViT sees
-the simulated latency as it would live. Conditions (the peers' robustness protocol):
-- pose noise: every non-ego agent's pose gets Gaussian x/y (sigma m) and yaw (sigma deg) errors
-  (the fused cloud of early fusion is rebuilt from the noisy poses; GT is untouched);
-- latency k frames: every non-ego agent's cloud and (true) pose come from k sweeps (100 ms each)
-  before the ego's, and their time delay is the stamp difference.
+Evaluation reads the test split through the training view (``data/view.py``) under one of the
+robustness conditions (``data/conditions.py``: pose noise, latency) and runs the strategy's
+offline path, the same code as ``v2x-ahd-eval``: every row's recorded command reproduces it.
 """
 
 from __future__ import annotations
@@ -25,7 +22,7 @@ import subprocess
 import sys
 import time
 from collections import deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -263,98 +260,13 @@ def run_trainings(runs: Sequence[TrainRun], data: Path, out_root: Path, epochs: 
     return results
 
 
-# -- evaluation conditions ------------------------------------------------------------------
-def _planar(dx: float, dy: float, dyaw: float) -> np.ndarray:
-    c, s = np.cos(dyaw), np.sin(dyaw)
-    D = np.eye(4)
-    D[:2, :2] = [[c, -s], [s, c]]
-    D[:2, 3] = dx, dy
-    return D
-
-
-def with_pose_noise(sample: Any, rng: np.random.Generator, sigma_xy: float,
-                    sigma_yaw_deg: float) -> Any:
-    """Copy of a CoopSample whose non-ego poses carry Gaussian errors (x, y, yaw about the
-    agent's own origin); the fused cloud is rebuilt from the noisy poses."""
-    import dataclasses
-
-    T = sample.T_ego_agent.copy()
-    a = T.shape[0]
-    if a < 2 or (sigma_xy == 0 and sigma_yaw_deg == 0):
-        return sample
-    dxy = rng.normal(0.0, sigma_xy, (a - 1, 2))
-    dyaw = np.deg2rad(rng.normal(0.0, sigma_yaw_deg, a - 1))
-    parts = np.split(sample.fused, np.cumsum([len(c) for c in sample.clouds])[:-1])
-    fused = [parts[0]]
-    for i in range(1, a):
-        Tn = T[i].copy()
-        Tn[:3, :3] = _planar(0, 0, dyaw[i - 1])[:3, :3] @ T[i][:3, :3]
-        Tn[:2, 3] += dxy[i - 1]
-        D = Tn @ np.linalg.inv(T[i])              # planar: commutes with the z shift
-        p = parts[i].copy()
-        p[:, :3] = (p[:, :3].astype(np.float64) @ D[:3, :3].T + D[:3, 3]).astype(np.float32)
-        fused.append(p)
-        T[i] = Tn
-    return dataclasses.replace(sample, T_ego_agent=T, fused=np.concatenate(fused))
-
-
-def delayed_samples(bags: Sequence[Path], cfg: Any, k: int, egos: str,
-                    keep_ego_box: bool = True) -> Iterator[tuple[Any, np.ndarray]]:
-    """(CoopSample, time delays (A,) s) with every non-ego agent k sweeps late."""
-    from ..bag.reader import BagReader
-    from ..data.view import build_sample, delayed_frame, select_egos
-
-    for path in bags:
-        reader = BagReader(path)
-        history: deque[Any] = deque(maxlen=k + 1)
-        for frame in reader.frames():
-            history.append(frame)
-            if len(history) <= k:
-                continue
-            old = history[0]
-            present = [a for a in frame.clouds if a in frame.poses]
-            for ego in select_egos(reader.agents, present, egos):
-                merged = delayed_frame(frame, ego, {n: old for n in {*old.clouds, *old.poses}})
-                s = build_sample(merged, reader.agents, ego, cfg.grid, cfg.data.comm_range,
-                                 cfg.data.max_agents, reader.name, keep_ego_box=keep_ego_box)
-                if s is None:
-                    continue
-                delay = np.array([0.0] + [(frame.stamp_ns - old.stamp_ns) * 1e-9] *
-                                 (len(s.agents) - 1), np.float32)
-                yield s, delay
-
-
-def condition_samples(bags: Sequence[Path], cfg: Any, cond: tuple[str, float, float, int],
-                      egos: str, seed: int = 0, keep_ego_box: bool = True
-                      ) -> Iterator[tuple[Any, np.ndarray]]:
-    from ..data.view import iter_samples
-
-    _, sxy, syaw, k = cond
-    if k > 0:
-        yield from delayed_samples(bags, cfg, k, egos, keep_ego_box)
-        return
-    rng = np.random.default_rng(seed)
-    for s in iter_samples([str(b) for b in bags], cfg.grid, cfg.data.comm_range, egos,
-                          cfg.data.max_agents, keep_ego_box=keep_ego_box):
-        yield with_pose_noise(s, rng, sxy, syaw), np.zeros(len(s.agents), np.float32)
-
-
-def detect(model: Any, batch: Any, strategy: str, delay: np.ndarray) -> list[Any]:
-    """The strategy's offline detection; intermediate fusion also gets the time delays."""
-    import torch
-
+# -- evaluation ----------------------------------------------------------------------------
+def detect(model: Any, batch: Any, strategy: str) -> list[Any]:
+    """The strategy's offline detection (intermediate fusion passes the samples' time delays
+    to the model, as the live ego does)."""
     from ..strategy import get_strategy
 
-    if strategy != "intermediate":
-        return get_strategy(strategy).detect_batch(model, batch)
-    from ..model.stages import EgoInput, run_stages
-    from ..strategy.intermediate import encode_batch
-
-    rl = batch.record_len
-    wire = encode_batch(model, batch.points, int(rl.sum()), model.ego_rows(rl))
-    return run_stages(model.ego_stages(), EgoInput(wire, rl, batch.T_ego_agent,
-                                                  batch.agent_types,
-                                                  torch.as_tensor(delay)))
+    return get_strategy(strategy).detect_batch(model, batch)
 
 
 def message_bytes(model: Any, batch: Any, strategy: str) -> float:
@@ -400,15 +312,16 @@ def test_time_params(model: Any, strategy: str) -> int:
     return sum(count(m) for m in mods)
 
 
-_SAMPLE_CACHE: dict[tuple[Any, ...], list[tuple[Any, np.ndarray]]] = {}
+_SAMPLE_CACHE: dict[tuple[Any, ...], list[Any]] = {}
 CACHE_MAX_FRAMES = 50     # small evaluations (--quick) keep their samples in memory
 
 
 def eval_samples(bags: Sequence[Path], cfg: Any, cond: tuple[str, float, float, int],
                  egos: str, max_frames: int | None, frame_stride: int = 1,
-                 protocol: str = "v2") -> list[tuple[Any, np.ndarray]] | Any:
-    """The test samples of one condition: every ``frame_stride``-th frame of every test
-    scenario (each with all its egos), at most ``max_frames`` samples."""
+                 protocol: str = "v2") -> list[Any] | Any:
+    """The test samples of one condition (data/conditions.py): every ``frame_stride``-th
+    frame of every test scenario (each with all its egos), at most ``max_frames`` samples."""
+    from ..data.conditions import condition_samples
     from ..data.view import every_kth_frame
     from ..eval.evaluator import PROTOCOLS
 
@@ -416,13 +329,25 @@ def eval_samples(bags: Sequence[Path], cfg: Any, cond: tuple[str, float, float, 
            egos, max_frames, frame_stride, protocol)
     if key in _SAMPLE_CACHE:
         return _SAMPLE_CACHE[key]
-    it = condition_samples(bags, cfg, cond, egos,
+    _, sxy, syaw, k = cond
+    it = condition_samples(bags, cfg.grid, cfg.data.comm_range, cfg.data.max_agents, egos,
+                           pose_noise=(sxy, syaw), latency_frames=k,
                            keep_ego_box=PROTOCOLS[protocol].ego_box_is_gt)
-    it = itertools.islice(every_kth_frame(it, frame_stride, key=lambda t: t[0]), max_frames)
+    it = itertools.islice(every_kth_frame(it, frame_stride), max_frames)
     if max_frames is None or max_frames > CACHE_MAX_FRAMES:
         return it
     _SAMPLE_CACHE[key] = list(it)
     return _SAMPLE_CACHE[key]
+
+
+def condition_flags(cond: tuple[str, float, float, int]) -> str:
+    """The ``v2x-ahd-eval`` flags of a condition ("" for clean)."""
+    _, sxy, syaw, k = cond
+    if k > 0:
+        return f" --latency-frames {k}"
+    if sxy or syaw:
+        return f" --pose-noise {sxy:g} {syaw:g}"
+    return ""
 
 
 def eval_path(out_root: Path, ev: EvalRun) -> Path:
@@ -453,9 +378,9 @@ def run_eval(ev: EvalRun, ckpt: Path, data: Path, out_root: Path, max_frames: in
     frames, nbytes, n_agents = [], [], []
     samples = eval_samples(bags, cfg, ev.condition, egos, max_frames, frame_stride, protocol)
     with torch.no_grad():
-        for sample, delay in samples:
+        for sample in samples:
             batch = collate([sample])
-            det = detect(model, batch, ev.strategy, delay)[0]
+            det = detect(model, batch, ev.strategy)[0]
             frames.append(make_frame(det.boxes.double().numpy(), det.scores.numpy(),
                                      sample.gt_boxes, sample.gt_ids, eval_range,
                                      f"{sample.scenario}:{sample.ego}@{sample.stamp_ns}",
@@ -480,12 +405,11 @@ def run_eval(ev: EvalRun, ckpt: Path, data: Path, out_root: Path, max_frames: in
                             f"{' '.join(str(b) for b in bags)} --fusion-mode {ev.strategy} "
                             f"--protocol {protocol} "
                             f"--eval-range {' '.join(f'{v:g}' for v in eval_range)}"
+                            + condition_flags(ev.condition)
                             + (f" --frame-stride {frame_stride}" if frame_stride > 1 else "")
                             + (f" --max-frames {max_frames}" if max_frames else "")),
            "wall_s": round(time.perf_counter() - t0, 2),
            "cpu_s": round(time.process_time() - c0, 2), "skipped": False}
-    if ev.condition[0] != "clean":
-        res["eval_command"] += "  # + condition " + ev.condition[0] + " (v2x-ahd-benchmark only)"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(res, indent=1))
     return res
@@ -526,7 +450,7 @@ def measure_latency(items: Sequence[tuple[str, Path, str]], data: Path, n_sample
             for _ in range(repeats):
                 for name, (m, _, strategy) in models.items():
                     t0, c0 = time.perf_counter(), time.process_time()
-                    detect(m, batch, strategy, np.zeros(len(s.agents), np.float32))
+                    detect(m, batch, strategy)
                     wall[name].append((time.perf_counter() - t0) * 1e3)
                     cpu[name].append((time.process_time() - c0) * 1e3)
     return {n: {"wall_ms": round(float(np.median(wall[n])), 2),

@@ -6,7 +6,9 @@ Two inputs:
                          GT is moved into the ego frame with the pose of the same stamp.
   --checkpoint CKPT --bags BAG...
                          runs the model through the training view (``data/view.py``) and
-                         ``model/inference.py: predict_samples``.
+                         ``model/inference.py: predict_samples``; ``--pose-noise`` and
+                         ``--latency-frames`` evaluate it under the benchmark's robustness
+                         conditions (``data/conditions.py``).
 Both compare in the height-normalized ego frame of the grid (z + sensor_height - ref height,
 as the training view), select GT with all 8 corners inside the range of ``--protocol`` (or
 ``--eval-range``) and drop predictions whose BEV corners leave its x/y range (the peers'
@@ -155,21 +157,25 @@ def checkpoint_frames(checkpoint: str | Path, bags: Sequence[str | Path],
                       eval_range: Sequence[float], fusion_mode: str = "intermediate",
                       egos: Any = "vehicles", device: str = "cpu",
                       max_frames: int | None = None, *,
-                      protocol: str = "opencood", frame_stride: int = 1
-                      ) -> Iterator[FrameResult]:
+                      protocol: str = "opencood", frame_stride: int = 1,
+                      pose_noise: tuple[float, float] = (0.0, 0.0), latency_frames: int = 0,
+                      noise_seed: int = 0) -> Iterator[FrameResult]:
     """FrameResults of a model run through the training view on ``bags``; ``frame_stride`` k
-    scores every k-th frame of each bag (every ego of it), the first one included."""
+    scores every k-th frame of each bag (every ego of it), the first one included;
+    ``pose_noise`` / ``latency_frames``: the robustness conditions (data/conditions.py)."""
     import torch
 
-    from ..data.view import every_kth_frame, iter_samples
+    from ..data.conditions import condition_samples
+    from ..data.view import every_kth_frame
     from ..model.checkpoint import load_checkpoint
     from ..model.inference import predict_samples
 
     torch.set_num_threads(min(2, torch.get_num_threads()))
     model, cfg, _ = load_checkpoint(checkpoint, map_location=device)
-    samples = iter_samples([str(b) for b in bags], cfg.grid, cfg.data.comm_range, egos,
-                           cfg.data.max_agents,
-                           keep_ego_box=PROTOCOLS[protocol].ego_box_is_gt)
+    samples = condition_samples(bags, cfg.grid, cfg.data.comm_range, cfg.data.max_agents, egos,
+                                pose_noise=pose_noise, latency_frames=latency_frames,
+                                seed=noise_seed,
+                                keep_ego_box=PROTOCOLS[protocol].ego_box_is_gt)
     if frame_stride < 1:
         raise ValueError(f"frame_stride {frame_stride} must be >= 1")
     if frame_stride > 1:
@@ -246,6 +252,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=None, help="stop after N samples")
     p.add_argument("--frame-stride", type=int, default=1, metavar="K",
                    help="with --checkpoint: score every K-th frame of each bag (default 1: all)")
+    p.add_argument("--pose-noise", type=float, nargs=2, default=(0.0, 0.0),
+                   metavar=("SIGMA_XY_M", "SIGMA_YAW_DEG"),
+                   help="with --checkpoint: Gaussian errors on every non-ego pose (robustness)")
+    p.add_argument("--latency-frames", type=int, default=0, metavar="K",
+                   help="with --checkpoint: the other agents' data K sweeps late (robustness)")
+    p.add_argument("--noise-seed", type=int, default=0, help="seed of --pose-noise")
     p.add_argument("--device", default="cpu")
     p.add_argument("--strict", action="store_true", help="fail on any bad or unmatched message")
     p.add_argument("--out-json", type=Path, default=None)
@@ -260,6 +272,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.detections_bag:
             from ..config import GridSpec
 
+            if args.latency_frames or any(args.pose_noise):
+                raise EvalInputError("--pose-noise / --latency-frames apply to a --checkpoint "
+                                     "run, not to recorded detections")
+
             ref_h = (args.ref_sensor_height if args.ref_sensor_height is not None
                      else GridSpec().ref_sensor_height)
             frames = detection_bag_frames(args.detections_bag, args.ego, args.eval_range, ref_h,
@@ -271,9 +287,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             frames = checkpoint_frames(args.checkpoint, args.bags, args.eval_range,
                                        args.fusion_mode, args.ego or "vehicles", args.device,
                                        args.max_frames, protocol=args.protocol,
-                                       frame_stride=args.frame_stride)
+                                       frame_stride=args.frame_stride,
+                                       pose_noise=tuple(args.pose_noise),
+                                       latency_frames=args.latency_frames,
+                                       noise_seed=args.noise_seed)
             source = {"checkpoint": str(args.checkpoint), "bags": [str(b) for b in args.bags],
-                      "fusion_mode": args.fusion_mode, "frame_stride": args.frame_stride}
+                      "fusion_mode": args.fusion_mode, "frame_stride": args.frame_stride,
+                      "pose_noise": list(args.pose_noise),
+                      "latency_frames": args.latency_frames}
         report = evaluate(frames, args.iou_thresholds, args.iou_mode,
                           corner_precision=args.corner_precision, protocol=args.protocol)
     except (EvalInputError, FileNotFoundError, ValueError) as e:

@@ -44,11 +44,13 @@ def all_own(n: int, device: Any) -> Any:
 
 
 def fuse_batch(model: Any, wire: Any, record_len: Any, T_ego_agent: Any,
-               agent_types: Any = None) -> list[Any]:
-    """Ego stages on received wire maps (offline: no latency, time delay 0)."""
+               agent_types: Any = None, time_delay: Any = None) -> list[Any]:
+    """Ego stages on received wire maps; ``time_delay`` ((sum A,) s, None = 0) as the live ego
+    computes it from the stamps."""
     from v2x_ahd_ros.model.stages import EgoInput, run_stages
 
-    return run_stages(model.ego_stages(), EgoInput(wire, record_len, T_ego_agent, agent_types))
+    return run_stages(model.ego_stages(), EgoInput(wire, record_len, T_ego_agent, agent_types,
+                                                  time_delay))
 
 
 OWN_SUFFIX = "feature_own"     # an agent's whole map for its own ego (selective methods)
@@ -94,4 +96,6 @@ class IntermediateStrategy(Strategy):
     def detect_batch(self, model: Any, batch: Any) -> list[Any]:
         rl = batch.record_len.to(model.anchors.device)
         wire = encode_batch(model, batch.points, int(rl.sum()), model.ego_rows(rl))
-        return fuse_batch(model, wire, rl, batch.T_ego_agent, getattr(batch, "agent_types", None))
+        delay = getattr(batch, "time_delay", None)     # set by simulated / evaluated latency
+        return fuse_batch(model, wire, rl, batch.T_ego_agent, getattr(batch, "agent_types", None),
+                          None if delay is None else delay.to(rl.device))
