@@ -8,7 +8,9 @@ those frames:
 * AP@0.5 / AP@0.7 per mode (per_frame and global_sort), and intermediate within 0.05 of early;
 * AP@0.5 per scenario: intermediate > none and late > none on every scenario;
 * recall@0.5 by the GT vehicle's heading relative to the ego (folded to 0-90 degrees): 30-60
-  degrees against within 10 degrees (target ratio >= 0.9);
+  degrees against within 10 degrees (target ratio >= 0.9), and the same bins split by vehicle
+  kind (car/van, truck/bus) and distance from the ego (0-20, 20-40, 40+ m), so that a gap
+  between the bins can be told apart from a different mix of vehicles or ranges in them;
 * recall@0.5 of trucks and buses together (target >= 0.7), and per class;
 * predictions on the ego's own vehicle (the evaluator's ``n_on_ego``; target 0).
 
@@ -51,6 +53,23 @@ def heading_bin(yaw: np.ndarray) -> list[str]:
                                                    "other")).tolist()
 
 
+def heading_strata(frames: list[FrameResult]) -> dict[str, dict[str, float]]:
+    """recall@0.5 per (heading bin, vehicle kind, distance band) of the GT."""
+    binned = []
+    for fr in frames:
+        g = np.asarray(fr.gt_boxes, dtype=float).reshape(-1, 7)
+        d = np.hypot(g[:, 0], g[:, 1])
+        band = np.where(d < 20.0, "0-20m", np.where(d < 40.0, "20-40m", "40m+"))
+        kind = ["truck/bus" if c in HEAVY else "car/van" for c in (fr.gt_classes or
+                                                                    ["car"] * len(g))]
+        keys = [f"{h}|{k}|{b}" for h, k, b in zip(heading_bin(g[:, 6]), kind, band,
+                                                  strict=True)]
+        binned.append(dataclasses.replace(fr, gt_classes=keys))
+    rep = evaluate(binned)
+    return {c: {"recall": rep.class_recall(c, 0.5), "gt": rep.per_class[c]["gt"]}
+            for c in sorted(rep.per_class)}
+
+
 def scenario_of(fr: FrameResult) -> str:
     return fr.name.split(":", 1)[0]
 
@@ -84,6 +103,7 @@ def run_mode(ckpt: str, bags: list[str], mode: str, stride: int, egos: str
         "per_scenario_ap50": per_scn,
         "recall50_by_heading": {c: {"recall": hrep.class_recall(c, 0.5),
                                     "gt": hrep.per_class[c]["gt"]} for c in hrep.per_class},
+        "recall50_by_heading_strata": heading_strata(frames),
         "recall50_by_class": {c: {"recall": rep.class_recall(c, 0.5),
                                   "gt": rep.per_class[c]["gt"]} for c in rep.per_class},
         "recall50_truck_bus": {"recall": heavy, "gt": n_heavy},
@@ -130,6 +150,14 @@ def report(res: dict[str, dict]) -> list[str]:
                      f"{h['diagonal']['recall']:.4f} ({h['diagonal']['gt']} GT) vs "
                      f"{h['aligned']['recall']:.4f} ({h['aligned']['gt']} GT), ratio "
                      f"{ratio:.3f} {verdict(ratio >= 0.9)}")
+    strata = inter.get("recall50_by_heading_strata", {})
+    for kind in ("car/van", "truck/bus"):
+        for band in ("0-20m", "20-40m", "40m+"):
+            cells = [f"{b} {strata[k]['recall']:.3f} ({strata[k]['gt']} GT)"
+                     for b in ("aligned", "diagonal", "other")
+                     if (k := f"{b}|{kind}|{band}") in strata]
+            if cells:
+                lines.append(f"  heading recall@0.5 {kind:<9} {band:<6}: " + ", ".join(cells))
     tb = inter["recall50_truck_bus"]
     lines.append(f"target trucks+buses recall@0.5 >= 0.7: {tb['recall']:.4f} ({tb['gt']} GT) "
                  f"{verdict(tb['recall'] >= 0.7)}")
