@@ -323,6 +323,33 @@ def test_cli_benchmark_recipes_never_mix(tmp_path: Path) -> None:
     assert bag_generator(REPO / "bags" / "sample_train_000") == 1
 
 
+def test_cli_benchmark_jobs_write_the_same_bags(tmp_path: Path) -> None:
+    """--jobs 2 generates scenarios in two processes; each scenario has its own seed, so the
+    bags hold the same sweeps and GT as a one-process run."""
+    from v2x_ahd_ros.bag.reader import BagReader
+
+    def bench(out: Path, *args: str) -> None:
+        res = subprocess.run([sys.executable, "-m", "v2x_ahd_ros.sim.cli", "benchmark",
+                              "--out", str(out), "--split", "val", "--scenarios", "2",
+                              "--frames", "1", *args], capture_output=True, text=True,
+                             cwd=REPO, timeout=300)
+        assert res.returncode == 0, res.stderr
+        assert "2 scenarios written" in res.stdout
+
+    bench(tmp_path / "one")
+    bench(tmp_path / "two", "--jobs", "2")
+    names = sorted(p.name for p in (tmp_path / "one" / "val").iterdir())
+    assert len(names) == 2 and names == sorted(p.name for p in (tmp_path / "two" / "val").iterdir())
+    for name in names:
+        a = list(BagReader(tmp_path / "one" / "val" / name).frames())
+        b = list(BagReader(tmp_path / "two" / "val" / name).frames())
+        assert len(a) == len(b) == 1
+        assert a[0].clouds.keys() == b[0].clouds.keys()
+        for agent in a[0].clouds:
+            assert np.array_equal(a[0].clouds[agent], b[0].clouds[agent])
+        assert np.array_equal(a[0].gt_boxes, b[0].gt_boxes)
+
+
 # -- generator 2: parts, sizes, traffic, ground, pedestrians, versions -----------------------
 def _corners_inside(parts: object, boxes: np.ndarray, tol: float = 1e-6) -> bool:
     """Every corner of every part box lies inside its owner's box."""

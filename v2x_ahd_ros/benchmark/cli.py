@@ -33,7 +33,7 @@ from .runner import (
     count_eval_samples,
     ensure_data,
     machine,
-    run_eval,
+    run_evals,
     run_plan,
     run_training,
     run_trainings,
@@ -106,15 +106,16 @@ def measure(args: argparse.Namespace, data: Path) -> dict[str, Any]:
         print(f"{tid:24s} {info['loop_s_per_iter']:7.3f} s/iter wall "
               f"({info['cpu_s_per_iter']:.3f} CPU s/iter, {info['iterations']} iterations, "
               f"{res['runs'][tid]['startup_s']:.0f} s start-up)", flush=True)
-    n = 12
+    # One evaluation per strategy on a few test samples, --jobs of them side by side too.
+    tasks = {ev.id: (ev, Path(infos[ev.train]["checkpoint"]), data, out, 12, "vehicles", 1,
+                     args.protocol)
+             for ev in plan.evals if ev.condition[0] == "clean" and ev.train in infos
+             and ev.method in ("v2xahd", "early", "late") and ev.backbone == "spare_pillar"}
     ev_s = []
-    for ev in plan.evals:
-        if ev.condition[0] == "clean" and ev.train in infos and ev.strategy in (
-                "intermediate", "early", "late") and ev.method in ("v2xahd", "early", "late"):
-            r = run_eval(ev, Path(infos[ev.train]["checkpoint"]), data, out, n, "vehicles",
-                         1, args.protocol)
-            ev_s.append(r["wall_s"] / max(1, r["frames"]))
-            print(f"eval {ev.id:18s} {ev_s[-1]:.3f} s/sample ({r['frames']} samples)")
+    for eid, r in run_evals(tasks, args.jobs).items():
+        ev_s.append(r["wall_s"] / max(1, r["frames"]))
+        print(f"eval {eid:18s} {ev_s[-1]:.3f} s/sample ({r['frames']} samples, model load "
+              "included)", flush=True)
     res["eval_s_per_sample"] = round(max(ev_s), 3) if ev_s else None
     (args.out / "measure.json").write_text(json.dumps(res, indent=1))
     return res
@@ -194,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
     stride = args.frame_stride or (1 if args.quick else 5)
     try:
         data_info = ({} if args.schedule else
-                     ensure_data(data, args.quick, args.recipe, args.scenarios, args.frames))
+                     ensure_data(data, args.quick, args.recipe, args.scenarios, args.frames,
+                                 args.jobs))
     except RuntimeError as exc:
         print(f"v2x-ahd-benchmark: {exc}", file=sys.stderr)
         return 2
@@ -206,7 +208,9 @@ def main(argv: list[str] | None = None) -> int:
         if not path.exists():
             print(f"v2x-ahd-benchmark: {path} missing: run --measure N first", file=sys.stderr)
             return 2
-        iters, text = schedule(json.loads(path.read_text()), n_eval, BUDGET_S)
+        # Data still to generate: ~25 min (recipe v2 with 2 processes, 2-core machine).
+        iters, text = schedule(json.loads(path.read_text()), n_eval, BUDGET_S,
+                               data_s=0.0 if n_eval else 1500.0)
         print(text)
         return 0
     if args.measure:
@@ -220,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
             print("v2x-ahd-benchmark: the full run needs --iters N or OUT/measure.json "
                   "(run --measure N first)", file=sys.stderr)
             return 2
-        iters, sched_text = schedule(json.loads(measured_path.read_text()), n_eval, BUDGET_S)
+        iters, sched_text = schedule(json.loads(measured_path.read_text()), n_eval, BUDGET_S,
+                                     data_s=data_info["wall_s"])
     elif measured_path.exists() and not args.quick:
         _, sched_text = schedule(json.loads(measured_path.read_text()), n_eval, BUDGET_S)
     try:

@@ -52,8 +52,10 @@ def machine() -> dict[str, Any]:
 
 # -- data -----------------------------------------------------------------------------------
 def sim_command(data: Path, quick: bool, recipe: str | None, scenarios: int | None,
-                frames: int | None) -> list[str]:
+                frames: int | None, jobs: int = 1) -> list[str]:
     cmd = [sys.executable, "-m", "v2x_ahd_ros.sim.cli", "benchmark", "--out", str(data)]
+    if jobs > 1:
+        cmd += ["--jobs", str(jobs)]
     if quick:
         scenarios, frames = scenarios or 1, frames or 4
     if scenarios is not None:
@@ -66,10 +68,11 @@ def sim_command(data: Path, quick: bool, recipe: str | None, scenarios: int | No
 
 
 def ensure_data(data: Path, quick: bool, recipe: str | None = None,
-                scenarios: int | None = None, frames: int | None = None) -> dict[str, Any]:
+                scenarios: int | None = None, frames: int | None = None,
+                jobs: int = 1) -> dict[str, Any]:
     """Reuse the splits under ``data`` or generate the missing ones (``v2x-ahd-sim benchmark``,
-    which keeps existing scenarios)."""
-    cmd = sim_command(data, quick, recipe, scenarios, frames)
+    which keeps existing scenarios; ``jobs`` processes)."""
+    cmd = sim_command(data, quick, recipe, scenarios, frames, jobs)
     splits = {s: sorted(p for p in (data / s).glob("*") if (p / "metadata.yaml").exists())
               for s in ("train", "val", "test")}
     if all(splits.values()):
@@ -464,6 +467,44 @@ def _eval_worker_init() -> None:
     torch.set_num_threads(1)
 
 
+def run_evals(tasks: dict[Any, tuple[Any, ...]], jobs: int,
+              deadline: float | None = None) -> dict[Any, dict[str, Any]]:
+    """``run_eval(*args)`` for every task (key -> args), ``jobs`` one-thread processes side by
+    side (1: in this process); stored results are read back, and after the ``deadline``
+    (time.monotonic) no evaluation starts: the missing keys are the ones not done."""
+    def late() -> bool:
+        return deadline is not None and time.monotonic() >= deadline
+
+    done: dict[Any, dict[str, Any]] = {}
+    if jobs <= 1:
+        for key, args in tasks.items():
+            if late() and not eval_path(args[3], args[0]).exists():
+                continue
+            log.info("eval %s", args[0].id)
+            done[key] = run_eval(*args)
+        return done
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    pending = deque(tasks.items())
+    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"),
+                             initializer=_eval_worker_init) as pool:
+        running: dict[Any, Any] = {}
+        while pending or running:
+            while pending and len(running) < jobs:
+                key, args = pending.popleft()
+                if eval_path(args[3], args[0]).exists():
+                    done[key] = run_eval(*args)           # reads the stored result
+                elif not late():
+                    running[pool.submit(run_eval, *args)] = key
+            if not running:
+                break
+            ended, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in ended:
+                done[running.pop(fut)] = fut.result()
+    return done
+
+
 def run_plan(plan: Plan, data: Path, out: Path, *, epochs: int,
              max_iters: int | None, threads: int, device: str, max_frames: int | None,
              latency_samples: int, frame_stride: int = 1, protocol: str = "v2",
@@ -497,38 +538,12 @@ def run_plan(plan: Plan, data: Path, out: Path, *, epochs: int,
     unique: dict[tuple[str, str, str], EvalRun] = {}
     for ev in plan.evals:
         unique.setdefault((ev.train, ev.strategy, ev.condition[0]), ev)
-    done: dict[tuple[str, str, str], dict[str, Any]] = {}
 
     def args_of(ev: EvalRun) -> tuple[Any, ...]:
         return (ev, Path(trains[ev.train]["checkpoint"]), data, out, max_frames, "vehicles",
                 frame_stride, protocol)
 
-    if jobs <= 1:
-        for key, ev in unique.items():
-            if late() and not eval_path(out, ev).exists():
-                continue
-            log.info("eval %s", ev.id)
-            done[key] = run_eval(*args_of(ev))
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
-        pending = deque(unique.items())
-        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"),
-                                 initializer=_eval_worker_init) as pool:
-            running: dict[Any, tuple[str, str, str]] = {}
-            while pending or running:
-                while pending and len(running) < jobs:
-                    key, ev = pending.popleft()
-                    if eval_path(out, ev).exists():
-                        done[key] = run_eval(*args_of(ev))        # reads the stored result
-                    elif not late():
-                        running[pool.submit(run_eval, *args_of(ev))] = key
-                if not running:
-                    break
-                ended, _ = wait(running, return_when=FIRST_COMPLETED)
-                for fut in ended:
-                    done[running.pop(fut)] = fut.result()
+    done = run_evals({key: args_of(ev) for key, ev in unique.items()}, jobs, deadline)
     progress.update(evals_done=len(done), evals=len(unique))
     if len(done) < len(unique):
         return {"complete": False, "trains": trains, "progress": progress}

@@ -2,7 +2,7 @@
 
     v2x-ahd-sim generate --out bags/my_scene --seed 3 --layout cross --frames 100 --cavs 3 --rsus 1
     v2x-ahd-sim samples --out bags --force          # the committed sample set (bags/README.md)
-    v2x-ahd-sim benchmark --split train|val|test|all [--recipe v2|v1]
+    v2x-ahd-sim benchmark --split train|val|test|all [--recipe v2|v1] [--jobs 2]
         # v2 (default, generator 2) -> data/benchmark_v2; v1 (the shipped checkpoint's) ->
         # data/benchmark
 """
@@ -14,6 +14,7 @@ import shutil
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -129,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="v2: generator 2, >= 12 val/test scenarios (default); v1: the recipe "
                     "of the shipped checkpoint")
     pb.add_argument("--split", choices=[*SPLITS, "all"], default="all")
+    pb.add_argument("--jobs", type=int, default=1,
+                    help="scenarios generated in parallel processes (2 on 2 cores)")
     pb.add_argument("--scenarios", type=int, default=None, help="override scenarios per split")
     pb.add_argument("--frames", type=int, default=None, help="override frames per scenario")
     pb.add_argument("--force", action="store_true")
@@ -172,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
                                      "data/benchmark")
             a.out = out_root
             t0 = time.perf_counter()
-            n = 0
+            todo = []
             for sp in splits:
                 for name, cfg in split_configs(sp, n_scenarios=a.scenarios, n_frames=a.frames,
                                                recipe=a.recipe):
@@ -185,14 +188,29 @@ def main(argv: list[str] | None = None) -> int:
                                              "--out or --force")
                         print(f"{name}: exists, kept (use --force to regenerate)")
                         continue
-                    run_one(name, cfg, out, force=True)
-                    n += 1
-            print(f"benchmark: {n} scenarios written in {time.perf_counter() - t0:.0f} s "
+                    todo.append((name, cfg, out))
+            if a.jobs > 1 and len(todo) > 1:
+                import multiprocessing as mp
+                from concurrent.futures import ProcessPoolExecutor
+
+                # Every scenario has its own seed: the bags do not depend on the process count.
+                with ProcessPoolExecutor(min(a.jobs, len(todo)),
+                                         mp_context=mp.get_context("spawn")) as pool:
+                    list(pool.map(_generate, todo))
+            else:
+                for item in todo:
+                    _generate(item)
+            print(f"benchmark: {len(todo)} scenarios written in {time.perf_counter() - t0:.0f} s "
                   f"-> {a.out}")
     except ValueError as e:
         print(f"v2x-ahd-sim: error: {e}", file=sys.stderr)
         return 2
     return 0
+
+
+def _generate(item: tuple[str, Any, Path]) -> None:
+    name, cfg, out = item
+    run_one(name, cfg, out, force=True)
 
 
 if __name__ == "__main__":
