@@ -35,7 +35,6 @@ from .runner import (
     machine,
     run_evals,
     run_plan,
-    run_training,
     run_trainings,
     test_bags,
 )
@@ -69,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper", action="store_true",
                    help="paper geometry and widths (default when --device resolves to cuda)")
     p.add_argument("--measured", type=Path, default=None,
-                   help="a measure.json whose 8-hour schedule goes into the report")
+                   help="a measure.json to plan from (default OUT/measure.json)")
     p.add_argument("--threads", type=int, default=1, help="torch threads with --jobs 1")
     p.add_argument("--jobs", type=int, default=1,
                    help="parallel one-thread training / evaluation processes (2 on 2 cores)")
@@ -93,11 +92,8 @@ def measure(args: argparse.Namespace, data: Path) -> dict[str, Any]:
     out = args.out / "measure"
     runs = [r for tid, r in plan.trains.items()
             if "_T" not in tid and not tid.startswith("ablation")]   # same cost as their base
-    if args.jobs > 1:
-        infos = run_trainings(runs, data, out, 1000, args.measure, "cpu", args.jobs)
-    else:
-        infos = {r.id: run_training(r, data, out, 1000, args.measure, args.threads, "cpu")
-                 for r in runs}
+    infos = run_trainings(runs, data, out, 1000, args.measure, "cpu", args.jobs,
+                          threads=args.threads)
     res: dict[str, Any] = {"jobs": args.jobs, "iterations": args.measure, "runs": {}}
     for tid, info in infos.items():
         res["runs"][tid] = {k: info[k] for k in ("loop_s_per_iter", "cpu_s_per_iter", "wall_s",
@@ -106,13 +102,18 @@ def measure(args: argparse.Namespace, data: Path) -> dict[str, Any]:
         print(f"{tid:24s} {info['loop_s_per_iter']:7.3f} s/iter wall "
               f"({info['cpu_s_per_iter']:.3f} CPU s/iter, {info['iterations']} iterations, "
               f"{res['runs'][tid]['startup_s']:.0f} s start-up)", flush=True)
-    # One evaluation per strategy on a few test samples, --jobs of them side by side too.
-    tasks = {ev.id: (ev, Path(infos[ev.train]["checkpoint"]), data, out, 12, "vehicles", 1,
-                     args.protocol)
-             for ev in plan.evals if ev.condition[0] == "clean" and ev.train in infos
-             and ev.method in ("v2xahd", "early", "late") and ev.backbone == "spare_pillar"}
+    # One evaluation per strategy on a few test samples, --jobs of them side by side too
+    # (one per checkpoint and strategy: the Table 3/4 rows that share v2xahd's are the same).
+    tasks: dict[tuple[str, str], tuple[Any, ...]] = {}
+    for ev in plan.evals:
+        if (ev.condition[0] == "clean" and ev.train in infos and ev.backbone == "spare_pillar"
+                and ev.method in ("v2xahd", "early", "late")):
+            tasks.setdefault((ev.train, ev.strategy), (
+                ev, Path(infos[ev.train]["checkpoint"]), data, out, 12, "vehicles", 1,
+                args.protocol))
     ev_s = []
-    for eid, r in run_evals(tasks, args.jobs).items():
+    for key, r in run_evals(tasks, args.jobs).items():
+        eid = tasks[key][0].id
         ev_s.append(r["wall_s"] / max(1, r["frames"]))
         print(f"eval {eid:18s} {ev_s[-1]:.3f} s/sample ({r['frames']} samples, model load "
               "included)", flush=True)
@@ -200,34 +201,33 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as exc:
         print(f"v2x-ahd-benchmark: {exc}", file=sys.stderr)
         return 2
-    n_eval = count_eval_samples(test_bags(data), stride) if test_bags(data) else 0
+    bags = test_bags(data)
+    n_eval = count_eval_samples(bags, stride) if bags else 0
     if max_frames:
         n_eval = min(n_eval, max_frames)
+    measured_path = args.measured or args.out / "measure.json"
     if args.schedule:
-        path = args.out / "measure.json"
-        if not path.exists():
-            print(f"v2x-ahd-benchmark: {path} missing: run --measure N first", file=sys.stderr)
+        if not measured_path.exists():
+            print(f"v2x-ahd-benchmark: {measured_path} missing: run --measure N first",
+                  file=sys.stderr)
             return 2
         # Data still to generate: ~25 min (recipe v2 with 2 processes, 2-core machine).
-        iters, text = schedule(json.loads(path.read_text()), n_eval, BUDGET_S,
-                               data_s=0.0 if n_eval else 1500.0)
+        _, text = schedule(json.loads(measured_path.read_text()), n_eval, BUDGET_S,
+                           data_s=0.0 if n_eval else 1500.0)
         print(text)
         return 0
     if args.measure:
         measure(args, data)
         return 0
-    sched_text = ""
-    iters = args.iters or (2 if args.quick else None)
-    measured_path = args.measured or args.out / "measure.json"
+    sched_iters, sched_text = None, ""
+    if measured_path.exists() and not args.quick:
+        sched_iters, sched_text = schedule(json.loads(measured_path.read_text()), n_eval,
+                                           BUDGET_S, data_s=data_info["wall_s"])
+    iters = args.iters or (2 if args.quick else sched_iters)
     if iters is None:
-        if not measured_path.exists():
-            print("v2x-ahd-benchmark: the full run needs --iters N or OUT/measure.json "
-                  "(run --measure N first)", file=sys.stderr)
-            return 2
-        iters, sched_text = schedule(json.loads(measured_path.read_text()), n_eval, BUDGET_S,
-                                     data_s=data_info["wall_s"])
-    elif measured_path.exists() and not args.quick:
-        _, sched_text = schedule(json.loads(measured_path.read_text()), n_eval, BUDGET_S)
+        print("v2x-ahd-benchmark: the full run needs --iters N or OUT/measure.json "
+              "(run --measure N first)", file=sys.stderr)
+        return 2
     try:
         iters = iters if args.quick else _planned_iters(args.out, iters, bool(args.iters))
     except ValueError as exc:

@@ -166,7 +166,6 @@ def _finish(run: TrainRun, out: Path, argv: list[str], max_iters: int | None,
             "checkpoint": str(out / "last.pt"), "skipped": False}
     info["loop_s_per_iter"] = round(info["loop_wall_s"] / max(1, info["iterations"]), 3)
     info["cpu_s_per_iter"] = round(info["cpu_s"] / max(1, info["iterations"]), 3)
-    info["wall_s_per_iter"] = round(info["wall_s"] / max(1, info["iterations"]), 3)
     if max_iters is not None and summary["iterations"] < max_iters:
         (out / "partial.json").write_text(json.dumps(
             {"wall_s": wall_s, "cpu_s": cpu_s, "legs": info["legs"]}, indent=1))
@@ -201,13 +200,15 @@ def run_training(run: TrainRun, data: Path, out_root: Path, epochs: int,
 
 def run_trainings(runs: Sequence[TrainRun], data: Path, out_root: Path, epochs: int,
                   max_iters: int | None, device: str, jobs: int,
-                  deadline: float | None = None) -> dict[str, dict[str, Any]]:
-    """Train ``runs`` in ``jobs`` parallel ``v2x-ahd-train`` processes of one thread each.
+                  deadline: float | None = None, threads: int = 1
+                  ) -> dict[str, dict[str, Any]]:
+    """Train ``runs``: ``jobs`` 1 one after the other in this process (``threads`` threads),
+    more in ``jobs`` parallel ``v2x-ahd-train`` processes of one thread each.
 
     Each process's log goes to ``OUT/runs/<id>/train.log``; its CPU seconds (wait4: the
     process and its loader worker) and wall seconds go to run.json. A run that fails raises
-    once the others have ended; with a ``deadline`` (time.monotonic) every process gets the
-    time left as ``--time-budget`` and no run starts after it."""
+    once the others have ended; with a ``deadline`` (time.monotonic) every run gets the time
+    left as ``--time-budget`` and no run starts after it."""
     results: dict[str, dict[str, Any]] = {}
     todo: deque[TrainRun] = deque()
     for run in runs:
@@ -216,6 +217,15 @@ def run_trainings(runs: Sequence[TrainRun], data: Path, out_root: Path, epochs: 
             todo.append(run)
         else:
             results[run.id] = info
+    if jobs <= 1:
+        for run in todo:
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            log.info("train %s", run.id)
+            left = None if deadline is None else (deadline - time.monotonic()) / 60.0
+            results[run.id] = run_training(run, data, out_root, epochs, max_iters, threads,
+                                           device, left)
+        return {r.id: results[r.id] for r in runs if r.id in results}     # the plan's order
     active: dict[int, tuple[TrainRun, list[str], float, Any]] = {}
     failed: list[str] = []
     try:
@@ -260,7 +270,7 @@ def run_trainings(runs: Sequence[TrainRun], data: Path, out_root: Path, epochs: 
             proc.wait()
     if failed:
         raise RuntimeError("training run(s) failed: " + "; ".join(failed))
-    return results
+    return {r.id: results[r.id] for r in runs if r.id in results}         # the plan's order
 
 
 # -- evaluation ----------------------------------------------------------------------------
@@ -515,20 +525,8 @@ def run_plan(plan: Plan, data: Path, out: Path, *, epochs: int,
     one-thread training processes, then that many one-thread evaluation processes. With a
     ``deadline`` (time.monotonic) nothing starts after it and the result has
     ``complete: False``: the same call later resumes (unfinished runs from their last.pt)."""
-    def late() -> bool:
-        return deadline is not None and time.monotonic() >= deadline
-
-    if jobs <= 1:
-        trains = {}
-        for tid, run in plan.trains.items():
-            if late() and _done_info(out / "runs" / tid) is None:
-                continue
-            log.info("train %s", tid)
-            left = None if deadline is None else (deadline - time.monotonic()) / 60.0
-            trains[tid] = run_training(run, data, out, epochs, max_iters, threads, device, left)
-    else:
-        trains = run_trainings(list(plan.trains.values()), data, out, epochs, max_iters,
-                               device, jobs, deadline)
+    trains = run_trainings(list(plan.trains.values()), data, out, epochs, max_iters, device,
+                           jobs, deadline, threads)
     finished = {t for t, i in trains.items() if i.get("finished", True)}
     progress = {"trains_done": len(finished), "trains": len(plan.trains)}
     if len(finished) < len(plan.trains):
