@@ -301,7 +301,15 @@ def test_loss_20pct_on_best_effort_clouds(rig: Rig) -> None:
         relay.send_signal(signal.SIGINT)
         relay.wait(10)
     table = (rig.tmp / "relay_clouds.log").read_text()
-    after = {a: rig.values(a) for a in AGENTS}
+    # Encoders first (a loaded CPU may still work off queued sweeps), then the fusion: the ego
+    # feature published last fires its frame wait_s later, after `after` was read. A frame
+    # that never comes still fails the exact count below, only 10 s later.
+    after = rig.settled_values()
+    want = _n(after["cav_0"], "count/published") - _n(before["cav_0"], "count/published")
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline and not (len(rig.dets) - n_det >= want
+                                               and len(rig.fused) >= len(rig.dets)):
+        rig.probe.spin_for(0.1)
     forwarded, dropped = {}, {}
     for line in table.splitlines():
         parts = line.split()
