@@ -11,6 +11,8 @@ those frames:
   degrees against within 10 degrees (target ratio >= 0.9), and the same bins split by vehicle
   kind (car/van, truck/bus) and distance from the ego (0-20, 20-40, 40+ m), so that a gap
   between the bins can be told apart from a different mix of vehicles or ranges in them;
+  and split by motion: ``stationary`` GT (the object's map position moves <= 0.05 m over the
+  whole scenario: parked vehicles, and any that stand still throughout) against ``moving``;
 * recall@0.5 of trucks and buses together (target >= 0.7), and per class;
 * predictions on the ego's own vehicle (the evaluator's ``n_on_ego``; target 0).
 
@@ -70,6 +72,52 @@ def heading_strata(frames: list[FrameResult]) -> dict[str, dict[str, float]]:
             for c in sorted(rep.per_class)}
 
 
+def stationary_ids(bag: str | Path, tol_m: float = 0.05) -> set[int]:
+    """Ids of the GT objects whose map-frame centre moves at most ``tol_m`` over the bag (seen
+    in at least two frames): parked vehicles and any that stand still throughout."""
+    from v2x_ahd_ros.bag.layout import GT_TOPIC
+    from v2x_ahd_ros.bag.reader import BagReader
+    from v2x_ahd_ros.convert.detections import detections_to_boxes
+
+    reader = BagReader(bag)
+    ids, xy = [], []
+    for m in reader.messages([GT_TOPIC]):
+        ds = detections_to_boxes(reader.decode(m))
+        ok = [i.lstrip("-").isdigit() for i in ds.ids]
+        ids.append(np.array([int(i) for i, k in zip(ds.ids, ok, strict=True) if k], np.int64))
+        xy.append(np.asarray(ds.boxes, dtype=float).reshape(-1, 7)[np.array(ok, bool), :2])
+    if not ids:
+        return set()
+    i_all, xy_all = np.concatenate(ids), np.concatenate(xy)
+    uniq, inv, n = np.unique(i_all, return_inverse=True, return_counts=True)
+    lo = np.full((len(uniq), 2), np.inf)
+    hi = np.full((len(uniq), 2), -np.inf)
+    np.minimum.at(lo, inv, xy_all)
+    np.maximum.at(hi, inv, xy_all)
+    still = (n >= 2) & (np.hypot(*(hi - lo).T) <= tol_m)
+    return {int(i) for i in uniq[still]}
+
+
+def motion_strata(frames: list[FrameResult], still: dict[str, set[int]]
+                  ) -> dict[str, dict[str, float]]:
+    """recall@0.5 per (heading bin, vehicle kind, stationary|moving) of the GT."""
+    binned = []
+    for fr in frames:
+        g = np.asarray(fr.gt_boxes, dtype=float).reshape(-1, 7)
+        if fr.gt_ids is None or len(fr.gt_ids) != len(g):
+            raise ValueError(f"{fr.name}: frames carry no GT ids: cannot split by motion")
+        s = still[scenario_of(fr)]
+        motion = ["stationary" if int(i) in s else "moving" for i in fr.gt_ids]
+        kind = ["truck/bus" if c in HEAVY else "car/van" for c in (fr.gt_classes or
+                                                                    ["car"] * len(g))]
+        keys = [f"{h}|{k}|{m}" for h, k, m in zip(heading_bin(g[:, 6]), kind, motion,
+                                                  strict=True)]
+        binned.append(dataclasses.replace(fr, gt_classes=keys))
+    rep = evaluate(binned)
+    return {c: {"recall": rep.class_recall(c, 0.5), "gt": rep.per_class[c]["gt"]}
+            for c in sorted(rep.per_class)}
+
+
 def scenario_of(fr: FrameResult) -> str:
     return fr.name.split(":", 1)[0]
 
@@ -96,6 +144,10 @@ def run_mode(ckpt: str, bags: list[str], mode: str, stride: int, egos: str
               for fr in frames]
     hrep = evaluate(binned)
     heavy, n_heavy = recall(rep, HEAVY)
+    still = {Path(b).name: stationary_ids(b) for b in bags}
+    unknown = {scenario_of(fr) for fr in frames} - set(still)
+    if unknown:
+        raise ValueError(f"scenarios {sorted(unknown)} are not the name of a --bags path")
     return {
         "mode": mode, "frames": len(frames), "gt": rep.n_gt, "wall_s": time.perf_counter() - t0,
         "ap": {m: {f"{t:g}": getattr(r, f"ap_{m}") for t, r in rep.results.items()}
@@ -104,6 +156,8 @@ def run_mode(ckpt: str, bags: list[str], mode: str, stride: int, egos: str
         "recall50_by_heading": {c: {"recall": hrep.class_recall(c, 0.5),
                                     "gt": hrep.per_class[c]["gt"]} for c in hrep.per_class},
         "recall50_by_heading_strata": heading_strata(frames),
+        "recall50_by_heading_motion": motion_strata(frames, still),
+        "stationary_objects": {k: len(v) for k, v in still.items()},
         "recall50_by_class": {c: {"recall": rep.class_recall(c, 0.5),
                                   "gt": rep.per_class[c]["gt"]} for c in rep.per_class},
         "recall50_truck_bus": {"recall": heavy, "gt": n_heavy},
@@ -158,6 +212,14 @@ def report(res: dict[str, dict]) -> list[str]:
                      if (k := f"{b}|{kind}|{band}") in strata]
             if cells:
                 lines.append(f"  heading recall@0.5 {kind:<9} {band:<6}: " + ", ".join(cells))
+    motion = inter.get("recall50_by_heading_motion", {})
+    for kind in ("car/van", "truck/bus"):
+        for mo in ("stationary", "moving"):
+            cells = [f"{b} {motion[k]['recall']:.3f} ({motion[k]['gt']} GT)"
+                     for b in ("aligned", "diagonal", "other")
+                     if (k := f"{b}|{kind}|{mo}") in motion]
+            if cells:
+                lines.append(f"  heading recall@0.5 {kind:<9} {mo:<10}: " + ", ".join(cells))
     tb = inter["recall50_truck_bus"]
     lines.append(f"target trucks+buses recall@0.5 >= 0.7: {tb['recall']:.4f} ({tb['gt']} GT) "
                  f"{verdict(tb['recall'] >= 0.7)}")

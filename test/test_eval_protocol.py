@@ -123,3 +123,12 @@ def test_cover_fraction_is_intersection_over_the_smaller_box() -> None:
     np.testing.assert_allclose(cover_fraction(a, b), [[1.0, 0.0]])
     c = np.array([[0.0, 0.0, 0.0, 4.0, 2.0, 1.0, np.pi / 2]])   # a cross: 2 x 2 overlap
     np.testing.assert_allclose(cover_fraction(a, c), [[0.5]])
+
+
+def test_frames_carry_the_ids_of_the_gt_they_keep() -> None:
+    ids = np.array([7, 8, 9, 10])
+    v2 = _frame(np.zeros((0, 7)), "v2", gt_ids=ids)
+    assert v2.gt_ids.tolist() == [7, 8, 9]                 # the pedestrian is don't-care in v2
+    oc = _frame(np.zeros((0, 7)), "opencood", gt_ids=ids)
+    assert oc.gt_ids.tolist() == [7, 10]                   # truck and bus out of the z range
+    assert _frame(np.zeros((0, 7)), "v2").gt_ids is None

@@ -91,6 +91,8 @@ class FrameResult:
     dontcare_boxes: np.ndarray | None = None    # (D, 7) regions where an unmatched prediction
     #                                             is neither TP nor FP (pedestrians, cyclists)
     ego_box: np.ndarray | None = None           # (1, 7) the ego's own vehicle: counted
+    gt_ids: np.ndarray | None = None            # (K,) object ids of gt_boxes, for analyses
+    #                                             that follow an object (not used in scoring)
 
 
 @dataclass
@@ -516,6 +518,7 @@ def protocol_frame(
     keep = _pred_in_range(pb, rng)
     return FrameResult(pb[keep], ps[keep], sel_boxes, name=name,
                        gt_classes=[str(c) for c in cls[idx]],
+                       gt_ids=None if ids is None else ids[idx],
                        dontcare_boxes=dc if len(dc) else None,
                        ego_box=None if ego_box is None or np.asarray(ego_box).size == 0
                        else np.asarray(ego_box, dtype=np.float64).reshape(-1, 7))
