@@ -83,7 +83,11 @@ class Rig:
         self.pub_cloud_tx = {a: self.probe.node.create_publisher(
             PointCloud2, f"/{a}/lidar/points_tx", sensor_qos(5)) for a in AGENTS}
         self.stamp = (time.time_ns() // 1_000_000_000) * 1_000_000_000
-        self.wait_ready()
+        try:
+            self.wait_ready()
+        except BaseException:
+            self.close()
+            raise
 
     @property
     def procs(self) -> tuple[NodeProcess, ...]:
@@ -198,9 +202,13 @@ class Rig:
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
     r = Rig(tmp_path_factory.mktemp("faults"))
-    r.wait_for(r.step(10)[-1], 30)
-    assert list(r.by_stamp().values())[-3:] == [3, 3, 3], (
-        r.by_stamp(), {h: r.values(h) for h in (*AGENTS, "cav_0/fusion")})
+    try:
+        r.wait_for(r.step(10)[-1], 30)
+        assert list(r.by_stamp().values())[-3:] == [3, 3, 3], (
+            r.by_stamp(), {h: r.values(h) for h in (*AGENTS, "cav_0/fusion")})
+    except BaseException:
+        r.close()            # a failed set-up never reaches the teardown below
+        raise
     yield r
     codes = r.close()
     assert codes == [0] * len(codes), [p.log()[-1500:] for p in r.procs]

@@ -8,6 +8,7 @@ test's own rclpy Context + node + executor; every wait is ``spin_once`` in a dea
 
 from __future__ import annotations
 
+import atexit
 import os
 import signal
 import subprocess
@@ -44,8 +45,21 @@ def ros_test_env(domain_id: int) -> dict[str, str]:
     return env
 
 
+_STARTED: list[subprocess.Popen] = []     # strong references: a dropped NodeProcess counts too
+
+
+@atexit.register
+def _kill_leftovers() -> None:
+    # A fixture whose set-up failed never reaches its teardown: its nodes would outlive the test
+    # run and load the CPU (and the DDS domain) of whatever runs next.
+    for proc in _STARTED:
+        if proc.poll() is None:
+            proc.kill()
+
+
 class NodeProcess:
-    """One node in a child process; ``stop()`` sends SIGINT and returns the exit status."""
+    """One node in a child process; ``stop()`` sends SIGINT and returns the exit status.
+    Nodes still running when the test process exits are killed."""
 
     def __init__(self, node: str, params: dict[str, Any], env: dict[str, str], workdir: Path,
                  namespace: str = "") -> None:
@@ -69,6 +83,7 @@ class NodeProcess:
         self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(cmd, env=env, cwd=str(REPO), stdout=self._log,
                                      stderr=subprocess.STDOUT)
+        _STARTED.append(self.proc)
 
     def alive(self) -> bool:
         return self.proc.poll() is None
