@@ -32,6 +32,7 @@ import itertools
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -55,21 +56,28 @@ def heading_bin(yaw: np.ndarray) -> list[str]:
                                                    "other")).tolist()
 
 
-def heading_strata(frames: list[FrameResult]) -> dict[str, dict[str, float]]:
-    """recall@0.5 per (heading bin, vehicle kind, distance band) of the GT."""
+def _strata(frames: list[FrameResult], third: Callable[[FrameResult, np.ndarray], list[str]]
+            ) -> dict[str, dict[str, float]]:
+    """recall@0.5 per (heading bin, vehicle kind, ``third(frame, gt)``) of the GT."""
     binned = []
     for fr in frames:
         g = np.asarray(fr.gt_boxes, dtype=float).reshape(-1, 7)
-        d = np.hypot(g[:, 0], g[:, 1])
-        band = np.where(d < 20.0, "0-20m", np.where(d < 40.0, "20-40m", "40m+"))
         kind = ["truck/bus" if c in HEAVY else "car/van" for c in (fr.gt_classes or
                                                                     ["car"] * len(g))]
-        keys = [f"{h}|{k}|{b}" for h, k, b in zip(heading_bin(g[:, 6]), kind, band,
+        keys = [f"{h}|{k}|{x}" for h, k, x in zip(heading_bin(g[:, 6]), kind, third(fr, g),
                                                   strict=True)]
         binned.append(dataclasses.replace(fr, gt_classes=keys))
     rep = evaluate(binned)
     return {c: {"recall": rep.class_recall(c, 0.5), "gt": rep.per_class[c]["gt"]}
             for c in sorted(rep.per_class)}
+
+
+def heading_strata(frames: list[FrameResult]) -> dict[str, dict[str, float]]:
+    """recall@0.5 per (heading bin, vehicle kind, distance band) of the GT."""
+    def band(_: FrameResult, g: np.ndarray) -> list[str]:
+        d = np.hypot(g[:, 0], g[:, 1])
+        return np.where(d < 20.0, "0-20m", np.where(d < 40.0, "20-40m", "40m+")).tolist()
+    return _strata(frames, band)
 
 
 def stationary_ids(bag: str | Path, tol_m: float = 0.05) -> set[int]:
@@ -101,21 +109,12 @@ def stationary_ids(bag: str | Path, tol_m: float = 0.05) -> set[int]:
 def motion_strata(frames: list[FrameResult], still: dict[str, set[int]]
                   ) -> dict[str, dict[str, float]]:
     """recall@0.5 per (heading bin, vehicle kind, stationary|moving) of the GT."""
-    binned = []
-    for fr in frames:
-        g = np.asarray(fr.gt_boxes, dtype=float).reshape(-1, 7)
+    def motion(fr: FrameResult, g: np.ndarray) -> list[str]:
         if fr.gt_ids is None or len(fr.gt_ids) != len(g):
             raise ValueError(f"{fr.name}: frames carry no GT ids: cannot split by motion")
         s = still[scenario_of(fr)]
-        motion = ["stationary" if int(i) in s else "moving" for i in fr.gt_ids]
-        kind = ["truck/bus" if c in HEAVY else "car/van" for c in (fr.gt_classes or
-                                                                    ["car"] * len(g))]
-        keys = [f"{h}|{k}|{m}" for h, k, m in zip(heading_bin(g[:, 6]), kind, motion,
-                                                  strict=True)]
-        binned.append(dataclasses.replace(fr, gt_classes=keys))
-    rep = evaluate(binned)
-    return {c: {"recall": rep.class_recall(c, 0.5), "gt": rep.per_class[c]["gt"]}
-            for c in sorted(rep.per_class)}
+        return ["stationary" if int(i) in s else "moving" for i in fr.gt_ids]
+    return _strata(frames, motion)
 
 
 def scenario_of(fr: FrameResult) -> str:
@@ -129,8 +128,9 @@ def recall(rep: EvalReport, classes: tuple[str, ...], thr: float = 0.5) -> tuple
     return (hit / gt if gt else float("nan")), gt
 
 
-def run_mode(ckpt: str, bags: list[str], mode: str, stride: int, egos: str
-             ) -> dict[str, object]:
+def run_mode(ckpt: str, bags: list[str], mode: str, stride: int, egos: str,
+             still: dict[str, set[int]]) -> dict[str, object]:
+    """One mode's figures; ``still``: stationary GT ids per scenario (``stationary_ids``)."""
     t0 = time.perf_counter()
     rng = PROTOCOLS["v2"].eval_range
     frames = list(checkpoint_frames(ckpt, bags, rng, mode, egos, protocol="v2",
@@ -144,7 +144,6 @@ def run_mode(ckpt: str, bags: list[str], mode: str, stride: int, egos: str
               for fr in frames]
     hrep = evaluate(binned)
     heavy, n_heavy = recall(rep, HEAVY)
-    still = {Path(b).name: stationary_ids(b) for b in bags}
     unknown = {scenario_of(fr) for fr in frames} - set(still)
     if unknown:
         raise ValueError(f"scenarios {sorted(unknown)} are not the name of a --bags path")
@@ -204,22 +203,17 @@ def report(res: dict[str, dict]) -> list[str]:
                      f"{h['diagonal']['recall']:.4f} ({h['diagonal']['gt']} GT) vs "
                      f"{h['aligned']['recall']:.4f} ({h['aligned']['gt']} GT), ratio "
                      f"{ratio:.3f} {verdict(ratio >= 0.9)}")
-    strata = inter.get("recall50_by_heading_strata", {})
-    for kind in ("car/van", "truck/bus"):
-        for band in ("0-20m", "20-40m", "40m+"):
-            cells = [f"{b} {strata[k]['recall']:.3f} ({strata[k]['gt']} GT)"
-                     for b in ("aligned", "diagonal", "other")
-                     if (k := f"{b}|{kind}|{band}") in strata]
-            if cells:
-                lines.append(f"  heading recall@0.5 {kind:<9} {band:<6}: " + ", ".join(cells))
-    motion = inter.get("recall50_by_heading_motion", {})
-    for kind in ("car/van", "truck/bus"):
-        for mo in ("stationary", "moving"):
-            cells = [f"{b} {motion[k]['recall']:.3f} ({motion[k]['gt']} GT)"
-                     for b in ("aligned", "diagonal", "other")
-                     if (k := f"{b}|{kind}|{mo}") in motion]
-            if cells:
-                lines.append(f"  heading recall@0.5 {kind:<9} {mo:<10}: " + ", ".join(cells))
+    for key, thirds, width in (("recall50_by_heading_strata", ("0-20m", "20-40m", "40m+"), 6),
+                               ("recall50_by_heading_motion", ("stationary", "moving"), 10)):
+        strata = inter.get(key, {})
+        for kind in ("car/van", "truck/bus"):
+            for x in thirds:
+                cells = [f"{b} {strata[k]['recall']:.3f} ({strata[k]['gt']} GT)"
+                         for b in ("aligned", "diagonal", "other")
+                         if (k := f"{b}|{kind}|{x}") in strata]
+                if cells:
+                    lines.append(f"  heading recall@0.5 {kind:<9} {x:<{width}}: "
+                                 + ", ".join(cells))
     tb = inter["recall50_truck_bus"]
     lines.append(f"target trucks+buses recall@0.5 >= 0.7: {tb['recall']:.4f} ({tb['gt']} GT) "
                  f"{verdict(tb['recall'] >= 0.7)}")
@@ -249,7 +243,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not (a.checkpoint and a.bags):
         ap.error("--checkpoint and --bags are needed (or --merge)")
-    res = {m: run_mode(a.checkpoint, a.bags, m, a.frame_stride, a.egos) for m in a.modes}
+    still = {Path(b).name: stationary_ids(b) for b in a.bags}       # GT only: read once
+    res = {m: run_mode(a.checkpoint, a.bags, m, a.frame_stride, a.egos, still) for m in a.modes}
     for line in report(res):
         print(line)
     if a.json:
