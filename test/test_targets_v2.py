@@ -161,3 +161,37 @@ def test_v2_config_round_trips_through_a_checkpoint(tmp_path: Path) -> None:
     assert cfg_old.anchors.num_anchors == 2 and not cfg_old.head.ego_footprint_on
     assert cfg_old.data.keep_ego_box and not cfg_old.train.augment_full_scene
     assert cfg_old.data.ego_agents == "vehicles" and cfg_old.train.val_protocol == "opencood"
+
+
+def _positive_rotations(cfg: AnchorConfig, box: list[float]) -> set[int]:
+    anchors = make_anchors(V2.grid, V2.student.neck_stride, cfg).view(-1, 7)
+    t = assign_targets(anchors, [torch.tensor([box])], cfg, math.pi / 4)
+    pos = anchors[t.labels[0] == 1]
+    small = pos[:, 3] < 6.0                                     # the car/van size only
+    return {round(math.degrees(float(r))) for r in pos[small, 6]}
+
+
+def test_rotated_matching_tells_45_from_135_degrees() -> None:
+    """Enclosing boxes of the 45- and 135-degree anchors are the same square: a car at 45
+    degrees is positive on both. Rotated IoU keeps it on its own orientation."""
+    rotated = dataclasses.replace(V2.anchors, matching="rotated")
+    for yaw, own in ((45.0, 45), (135.0, 135), (225.0, 45), (0.0, 0), (92.0, 90)):
+        car = [10.4, 4.4, -0.95, 4.4, 1.85, 1.7, math.radians(yaw)]
+        assert _positive_rotations(rotated, car) == {own}, yaw
+    car45 = [10.4, 4.4, -0.95, 4.4, 1.85, 1.7, math.radians(45.0)]
+    assert _positive_rotations(V2.anchors, car45) == {45, 135}      # the old matching
+
+
+def test_rotated_matching_keeps_every_gt_covered_in_a_dense_scene() -> None:
+    rng = np.random.default_rng(7)
+    cfg = dataclasses.replace(V2.anchors, matching="rotated")
+    anchors = make_anchors(V2.grid, V2.student.neck_stride, cfg).view(-1, 7)
+    boxes = [[rng.uniform(-45, 45), rng.uniform(-22, 22), -1.0, l, w, 1.6,
+              rng.uniform(-math.pi, math.pi)]
+             for l, w in [(4.4, 1.8), (10.0, 2.5), (13.0, 2.55), (3.6, 1.6)] * 8]
+    assert _covered(anchors, torch.tensor(boxes, dtype=torch.float32), cfg).all()
+
+
+def test_unknown_matching_is_refused() -> None:
+    with pytest.raises(ValueError, match="matching"):
+        AnchorConfig(matching="nearest")

@@ -206,6 +206,9 @@ class FusionConfig:
         return {"method": self.method, **_to_plain(dataclasses.asdict(self.params))}
 
 
+ANCHOR_MATCHING = ("enclosing", "rotated")
+
+
 @dataclass(frozen=True)
 class AnchorConfig:
     """Anchors per feature cell: every size x every rotation (size-major, see model/anchors.py).
@@ -221,6 +224,11 @@ class AnchorConfig:
     pos_iou: float = 0.6
     neg_iou: float = 0.45
     extra_sizes: tuple[tuple[float, float, float, float], ...] = ()
+    # How anchors and GT are compared for assignment (model/targets.py): "enclosing" (the peers'
+    # axis-aligned boxes around each rotated footprint) or "rotated" (exact rotated BEV IoU).
+    # With anchors at 45 and 135 degrees, "enclosing" cannot tell the two apart: both enclose
+    # the same square, so every diagonal vehicle is positive on both.
+    matching: str = "enclosing"
 
     def __post_init__(self) -> None:
         if len(self.size_lwh) != 3 or min(self.size_lwh) <= 0:
@@ -231,6 +239,8 @@ class AnchorConfig:
                     f"extra_sizes[{i}]: need (l, w, h, z_center) with positive sizes, got {size}")
         if not self.rotations:
             raise ConfigError("rotations: need at least one anchor rotation")
+        if self.matching not in ANCHOR_MATCHING:
+            raise ConfigError(f"matching: must be one of {ANCHOR_MATCHING}, got {self.matching!r}")
         if not 0.0 <= self.neg_iou <= self.pos_iou <= 1.0:
             raise ConfigError(
                 f"pos_iou: need 0 <= neg_iou ({self.neg_iou}) <= pos_iou ({self.pos_iou}) <= 1"

@@ -3,10 +3,11 @@
 Coding, anchor a = (xa, ya, za, la, wa, ha, ra), d = sqrt(la^2 + wa^2):
     (xg - xa) / d, (yg - ya) / d, (zg - za) / ha, log(lg / la), log(wg / wa), log(hg / ha), rg - ra
 Assignment: IoU of axis-aligned BEV boxes (each box replaced by the axis-aligned rectangle that
-encloses its rotated footprint); positive if IoU > pos_iou or if the anchor is forced to a GT as
-its best free anchor (every GT box gets one, see ``force_match``), negative if IoU < neg_iou,
-otherwise ignored. Direction bins resolve the 180 deg ambiguity left
-by the sine-difference yaw loss.
+encloses its rotated footprint; ``AnchorConfig.matching="rotated"``: the exact IoU of the rotated
+footprints, which tells a 45-degree anchor from a 135-degree one); positive if IoU > pos_iou or
+if the anchor is forced to a GT as its best free anchor (every GT box gets one, see
+``force_match``), negative if IoU < neg_iou, otherwise ignored. Direction bins resolve the
+180 deg ambiguity left by the sine-difference yaw loss.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import torch
 from torch import Tensor
 
 from ..config import AnchorConfig
+from .iou import pairwise_iou
 
 
 @dataclass
@@ -136,7 +138,11 @@ def assign_targets(anchors: Tensor, gt_boxes: list[Tensor], cfg: AnchorConfig,
     Every GT box that overlaps any anchor gets at least one positive anchor (``force_match``).
     """
     m = anchors.shape[0]
-    anchor_bev = bev_enclosing(anchors)
+    rotated = cfg.matching == "rotated"
+    if rotated:     # exact rotated IoU (numpy, only the pairs whose bounds overlap)
+        anchors_np = anchors.detach().cpu().double().numpy()
+    else:
+        anchor_bev = bev_enclosing(anchors)
     labels, regs, dirs = [], [], []
     for gt in gt_boxes:  # loop over the batch only; everything per anchor is vectorized
         gt = gt.to(anchors)
@@ -144,7 +150,11 @@ def assign_targets(anchors: Tensor, gt_boxes: list[Tensor], cfg: AnchorConfig,
         reg = anchors.new_zeros(m, 7)
         dr = torch.zeros(m, dtype=torch.long, device=anchors.device)
         if gt.shape[0]:
-            iou = aligned_iou(anchor_bev, bev_enclosing(gt))           # (M, K)
+            if rotated:
+                iou = torch.from_numpy(pairwise_iou(anchors_np, gt.detach().cpu().double().numpy(),
+                                                    "bev")).to(anchors)            # (M, K)
+            else:
+                iou = aligned_iou(anchor_bev, bev_enclosing(gt))           # (M, K)
             best_iou, best_gt = iou.max(dim=1)
             lab[(best_iou >= cfg.neg_iou) & (best_iou <= cfg.pos_iou)] = -1
             pos = best_iou > cfg.pos_iou
