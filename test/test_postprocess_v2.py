@@ -156,3 +156,72 @@ def test_late_combine_keeps_a_roadside_egos_origin_and_counts_a_vehicles() -> No
         boxes, scores = late.combine(None, V2, group, T, 1.8, tm)
         assert len(boxes) == n and tm.counts.get("on_ego_footprint", 0) == dropped
         assert (np.linalg.norm(boxes[:, :2], axis=1) < 0.5).any() == (ego_type == 1)
+
+
+# Measured on validation (val_006_cross, ego cav_0, late fusion): an 11.4 m false positive that
+# covers 0.22 of that ego's own 4.50 x 2.15 m car but 0.20 of the configured 4.8 x 2.0 m
+# footprint, so the configured filter kept it and the evaluator counted it on the ego.
+EGO_CAR = np.array([[0.0, 0.0, -0.78, 4.5, 2.15, 2.04, 0.0]])
+OVERLAPPING = np.array([[-3.15, 4.19, -0.02, 11.39, 2.83, 3.53, 2.5]])
+
+
+def test_recorded_footprint_replaces_the_configured_one() -> None:
+    from v2x_ahd_ros.model.ego_footprint import cover_fraction, footprint_box
+
+    assert cover_fraction(OVERLAPPING, EGO_CAR)[0, 0] > V2.head.ego_overlap
+    assert cover_fraction(OVERLAPPING, footprint_box(V2.head))[0, 0] <= V2.head.ego_overlap
+    s = np.array([0.9])
+    assert len(postprocess(OVERLAPPING, s, V2.head, V2.grid)[0]) == 1
+    stats: dict[str, int] = {}
+    assert len(postprocess(OVERLAPPING, s, V2.head, V2.grid, footprint=EGO_CAR,
+                           stats=stats)[0]) == 0
+    assert stats == {"on_ego_footprint": 1}
+    # the configured filter still switches it: a roadside unit, or a config without footprint
+    assert len(postprocess(OVERLAPPING, s, V2.head, V2.grid, ego_vehicle=False,
+                           footprint=EGO_CAR)[0]) == 1
+    off = dataclasses.replace(V2.head, ego_footprint_lw=(0.0, 0.0))
+    assert len(postprocess(OVERLAPPING, s, off, V2.grid, footprint=EGO_CAR)[0]) == 1
+
+
+def test_offline_paths_take_each_egos_recorded_box() -> None:
+    """The batch's ego boxes become per-sample footprints (none: the configured one), and the
+    ego stages (intermediate, none), the early stages and late fusion's merge all filter with
+    them."""
+    import torch
+
+    from v2x_ahd_ros.data.dataset import CoopBatch
+    from v2x_ahd_ros.model.detector import V2XAHD
+    from v2x_ahd_ros.model.stages import EgoInput
+    from v2x_ahd_ros.strategy.base import recorded_footprints
+    from v2x_ahd_ros.strategy.late import merge_boxes
+
+    def batch(ego_boxes: list) -> CoopBatch:
+        return CoopBatch(points=torch.zeros(0, 5), record_len=torch.tensor([1, 1]),
+                         T_ego_agent=torch.eye(4).expand(2, 4, 4), fused_points=torch.zeros(0, 5),
+                         gt_boxes=[], gt_ids=[], agent_types=torch.tensor([0, 0]),
+                         ego_boxes=ego_boxes)
+
+    assert recorded_footprints(batch([])) is None
+    assert recorded_footprints(batch([torch.zeros(0, 7), torch.zeros(0, 7)])) is None
+    fps = recorded_footprints(batch([torch.zeros(0, 7), torch.tensor(EGO_CAR)]))
+    assert fps[0] is None and np.allclose(fps[1], EGO_CAR)
+
+    model = V2XAHD(V2, with_teacher=False).eval()
+    head = _head_with_boxes(model, OVERLAPPING)
+    for fp, n in ((None, 1), (EGO_CAR, 0)):
+        per_sample = None if fp is None else [fp]
+        stages = {s.name: s.fn for s in model.ego_stages()}
+        inp = EgoInput(torch.zeros(1, *model.wire_shape), torch.tensor([1]), torch.eye(4)[None],
+                       torch.tensor([0]), None, per_sample)
+        with torch.no_grad():
+            stages["decode"](inp)
+            assert len(stages["postprocess"](head)[0]) == n
+            early = model.early_stages(footprints=per_sample)[-1]
+            assert len(early.fn(head)[0]) == n
+        T = np.stack([np.eye(4), np.eye(4)])
+        T[1, 0, 3] = 10.0                          # a neighbour 10 m ahead saw the box
+        seen = OVERLAPPING.copy()
+        seen[:, 0] -= 10.0
+        boxes, _ = merge_boxes([(np.zeros((0, 7)), np.zeros(0)), (seen, np.array([0.9]))], T,
+                               V2.head, V2.grid, footprint=fp)
+        assert len(boxes) == n

@@ -162,10 +162,10 @@ class V2XAHD(nn.Module):
         Post-processing skips the ego-footprint filter for a roadside-unit ego (its
         ``EgoInput.agent_types``) and counts the boxes it drops in ``stats`` (when given).
         """
-        ego_vehicle: list[list[bool] | None] = [None]   # set by "decode" for "postprocess"
+        ego: list[Any] = [None, None]   # set by "decode" for "postprocess": types, footprints
 
         def decode(inp: EgoInput) -> FusionInput:
-            ego_vehicle[0] = inp.ego_vehicle()
+            ego[:] = [inp.ego_vehicle(), inp.ego_footprints]
             return self._decode_stage(inp)
 
         if self.splits_warp:
@@ -177,7 +177,7 @@ class V2XAHD(nn.Module):
         stages.append(Stage("head", self.head))
         if with_postprocess:
             stages.append(Stage("postprocess",
-                                lambda h: self.predict(h, ego_vehicle[0], stats)))
+                                lambda h: self.predict(h, ego[0], stats, ego[1])))
         return stages
 
     def require_teacher(self, what: str = "detect_early") -> None:
@@ -197,15 +197,16 @@ class V2XAHD(nn.Module):
         return self.teacher(pts.to(self.anchors.device), bsz).feature
 
     def early_stages(self, *, with_postprocess: bool = True, ego_vehicle: Any = None,
-                     stats: dict[str, int] | None = None) -> list[Stage]:
+                     stats: dict[str, int] | None = None,
+                     footprints: Any = None) -> list[Stage]:
         """(fused points (Q, 5), batch size) -> list[Detections]: the teacher (early fusion).
 
-        ``ego_vehicle``: one bool per sample (None: all vehicles), as in :meth:`predict`."""
+        ``ego_vehicle``, ``footprints``: per sample, as in :meth:`predict`."""
         stages = [Stage("early_encoder", self._early_encoder),
                   Stage("early_head", self.teacher_head if self.has_teacher else self._no_head)]
         if with_postprocess:
             stages.append(Stage("postprocess",
-                                lambda h: self.predict(h, ego_vehicle, stats)))
+                                lambda h: self.predict(h, ego_vehicle, stats, footprints)))
         return stages
 
     def _no_head(self, x: Tensor) -> HeadOutput:  # pragma: no cover - guarded by the encoder
@@ -239,11 +240,14 @@ class V2XAHD(nn.Module):
 
     @torch.no_grad()
     def predict(self, head_out: HeadOutput, ego_vehicle: Any = None,
-                stats: dict[str, int] | None = None) -> list[Detections]:
+                stats: dict[str, int] | None = None,
+                footprints: Any = None) -> list[Detections]:
         """Decode + post-process (score filter, extent filter, rotated NMS) per sample.
 
         ``ego_vehicle`` (one bool per sample; None = all vehicles): False for a roadside-unit
         ego skips the ego-footprint filter; ``stats["on_ego_footprint"]`` counts its drops.
+        ``footprints`` (one (1, 7) box or None per sample; None = all configured): the ego's
+        own vehicle as recorded, in place of the configured footprint.
         """
         boxes, scores = self.decode(head_out)
         out = []
@@ -254,7 +258,8 @@ class V2XAHD(nn.Module):
                 continue
             veh = True if ego_vehicle is None else bool(ego_vehicle[b])
             bx, sc = postprocess(boxes[b][keep], scores[b][keep], self.cfg.head, self.grid,
-                                 ego_vehicle=veh, stats=stats)
+                                 ego_vehicle=veh, stats=stats,
+                                 footprint=None if footprints is None else footprints[b])
             out.append(Detections(torch.as_tensor(bx, dtype=torch.float32),
                                   torch.as_tensor(sc, dtype=torch.float32)))
         return out

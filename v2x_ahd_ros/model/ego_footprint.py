@@ -6,8 +6,10 @@ rectangle in the ego's (height-normalized) sensor frame:
 - live (nodes, ``postprocess``): ``HeadConfig.ego_footprint_lw`` centred at
   ``HeadConfig.ego_footprint_xy`` relative to the sensor, heading +x (the agent list has no size
   field: adding one would change the AgentInfo message hash and the bags already recorded);
-- recorded data (training view, evaluator): the GT box that contains the ego sensor's BEV
-  position (``data.view.ego_box_index``), the true size of that ego's car.
+- recorded data (training view, evaluator, and the offline detections of every strategy,
+  ``strategy.base.recorded_footprints``): the GT box that contains the ego sensor's BEV
+  position (``data.view.ego_box_index``), the true size of that ego's car. One configured
+  size cannot fit every ego of a recording (the generator's cars run from 3.5 to 5.4 m).
 
 A box is "on the footprint" when the intersection of the two BEV rectangles covers more than
 ``min_overlap`` of the smaller one: a box on the ego itself covers most of it, a neighbour in

@@ -11,7 +11,8 @@ dtype). Steps, in the peers' order:
    ego footprint: with ``cfg.ego_footprint_lw`` set and ``ego_vehicle`` (the default), a box
    covering more than ``cfg.ego_overlap`` of the ego's own vehicle (or of itself) is dropped,
    before NMS so that it suppresses no neighbour, and counted in ``stats["on_ego_footprint"]``
-   (``model/ego_footprint.py``);
+   (``model/ego_footprint.py``); the vehicle is ``footprint`` when given (the ego's own box as
+   recorded, offline), else the configured one;
 3. exact rotated BEV NMS at ``cfg.nms_iou`` on the ``cfg.pre_nms_top_k`` best (``nms.py``);
 4. keep boxes whose 4 BEV corners lie inside the x/y range (bounds inclusive; default the grid's
    x_range/y_range, or ``limit_range`` = [x_min, y_min, z_min, x_max, y_max, z_max]);
@@ -40,12 +41,15 @@ def postprocess_indices(
     limit_range: Sequence[float] | None = None,
     extent_mode: str = "peers",
     ego_vehicle: bool = True,
+    footprint: np.ndarray | None = None,
     stats: dict[str, int] | None = None,
 ) -> np.ndarray:
     """Indices (int64, descending score) of the boxes that survive post-processing.
 
     ``ego_vehicle=False`` (a roadside unit's frame) skips the ego-footprint filter; ``stats``
-    (optional) gets ``on_ego_footprint`` += the boxes dropped for lying on it.
+    (optional) gets ``on_ego_footprint`` += the boxes dropped for lying on it. ``footprint``
+    ((1, 7), optional): this frame's own vehicle, in place of ``cfg.ego_footprint_lw`` (which
+    still switches the filter on or off).
     """
     b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     s = np.asarray(scores).reshape(-1)
@@ -62,7 +66,10 @@ def postprocess_indices(
     keep &= np.all(ext <= cfg.max_box_extent, axis=1)
     z0, z1 = grid.z_range
     keep &= (b[:, 2] - b[:, 5] / 2 >= z0) & (b[:, 2] + b[:, 5] / 2 <= z1)
-    footprint = footprint_box(cfg) if ego_vehicle else None
+    own = footprint_box(cfg) if ego_vehicle else None
+    if own is not None and footprint is not None and np.asarray(footprint).size:
+        own = np.asarray(footprint, dtype=np.float64).reshape(-1, 7)[:1]
+    footprint = own
     if footprint is not None and keep.any():
         on_ego = np.zeros_like(keep)
         on_ego[keep] = on_footprint(b[keep], footprint, cfg.ego_overlap)
@@ -93,6 +100,7 @@ def postprocess(
     limit_range: Sequence[float] | None = None,
     extent_mode: str = "peers",
     ego_vehicle: bool = True,
+    footprint: np.ndarray | None = None,
     stats: dict[str, int] | None = None,
 ) -> tuple[Any, Any]:
     """Filtered (boxes, scores), descending score; numpy in -> numpy out, torch in -> torch out."""
@@ -102,10 +110,11 @@ def postprocess(
         idx = postprocess_indices(
             boxes.detach().to("cpu", torch.float64).numpy(), scores.detach().to("cpu").numpy(),
             cfg, grid, limit_range=limit_range, extent_mode=extent_mode,
-            ego_vehicle=ego_vehicle, stats=stats,
+            ego_vehicle=ego_vehicle, footprint=footprint, stats=stats,
         )
         sel = torch.from_numpy(idx).to(boxes.device)
         return boxes[sel], scores[sel]
     idx = postprocess_indices(boxes, scores, cfg, grid, limit_range=limit_range,
-                              extent_mode=extent_mode, ego_vehicle=ego_vehicle, stats=stats)
+                              extent_mode=extent_mode, ego_vehicle=ego_vehicle,
+                              footprint=footprint, stats=stats)
     return np.asarray(boxes)[idx].reshape(-1, 7), np.asarray(scores).reshape(-1)[idx]

@@ -59,6 +59,9 @@ class EgoInput:
     T_ego_agent: Tensor             # (sum A, 4, 4)
     agent_types: Tensor | None = None   # (sum A,) int64; None = vehicles
     time_delay: Tensor | None = None    # (sum A,) float32 s; None = 0
+    # (B,) each ego's own vehicle box (1, 7) as recorded (offline), for the post-processing's
+    # footprint filter; None (or a None item) = the configured footprint
+    ego_footprints: Sequence[Any] | None = None
 
     def ego_vehicle(self) -> list[bool] | None:
         """Per sample: is the ego (first agent) a vehicle? Roadside units (type 1) have no

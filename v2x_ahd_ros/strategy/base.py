@@ -24,7 +24,8 @@ from typing import Any, ClassVar
 import numpy as np
 
 __all__ = ["AgentSweep", "Contribution", "Payload", "Shared", "Strategy",
-           "available_strategies", "get_strategy", "register_strategy", "time_delays"]
+           "available_strategies", "get_strategy", "recorded_footprints", "register_strategy",
+           "time_delays"]
 
 NS = 1_000_000_000
 
@@ -88,6 +89,18 @@ def time_delays(group: Sequence[Contribution]) -> np.ndarray:
     """Seconds between the ego's stamp (group[0]) and each contribution's (0 for the ego)."""
     ego = group[0].stamp_ns
     return np.array([(ego - c.stamp_ns) / NS for c in group], np.float32)
+
+
+def recorded_footprints(batch: Any) -> list[np.ndarray | None] | None:
+    """Per sample of an offline batch, the ego's own vehicle box (1, 7) as recorded (None
+    where unknown), for the footprint filter: the configured footprint is one car's size, the
+    recorded box is this ego's. None when the batch carries none (live, or a user's bag)."""
+    boxes = getattr(batch, "ego_boxes", None)
+    if not boxes:
+        return None
+    out = [b.detach().cpu().double().numpy().reshape(-1, 7)[:1] if b.numel() else None
+           for b in boxes]
+    return out if any(b is not None for b in out) else None
 
 
 class Strategy:

@@ -10,7 +10,15 @@ import numpy as np
 
 from v2x_ahd_ros.geometry import transform_points
 
-from .base import AgentSweep, Contribution, Payload, Shared, Strategy, register_strategy
+from .base import (
+    AgentSweep,
+    Contribution,
+    Payload,
+    Shared,
+    Strategy,
+    recorded_footprints,
+    register_strategy,
+)
 
 
 @register_strategy
@@ -41,5 +49,6 @@ class EarlyStrategy(Strategy):
         # The fused cloud is in the ego's frame: a roadside-unit ego has no footprint to drop.
         ego_vehicle = None if types is None else \
             (types.cpu()[torch.cumsum(rl, 0).cpu() - rl.cpu()] != 1).tolist()
-        return run_stages(model.early_stages(ego_vehicle=ego_vehicle),
+        return run_stages(model.early_stages(ego_vehicle=ego_vehicle,
+                                             footprints=recorded_footprints(batch)),
                           (batch.fused_points, int(rl.numel())))

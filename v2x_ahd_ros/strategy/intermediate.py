@@ -14,6 +14,7 @@ from .base import (
     Payload,
     Shared,
     Strategy,
+    recorded_footprints,
     register_strategy,
     time_delays,
 )
@@ -44,13 +45,15 @@ def all_own(n: int, device: Any) -> Any:
 
 
 def fuse_batch(model: Any, wire: Any, record_len: Any, T_ego_agent: Any,
-               agent_types: Any = None, time_delay: Any = None) -> list[Any]:
+               agent_types: Any = None, time_delay: Any = None,
+               footprints: Any = None) -> list[Any]:
     """Ego stages on received wire maps; ``time_delay`` ((sum A,) s, None = 0) as the live ego
-    computes it from the stamps."""
+    computes it from the stamps; ``footprints``: each ego's recorded box (``recorded_footprints``)
+    for the footprint filter, None = the configured one."""
     from v2x_ahd_ros.model.stages import EgoInput, run_stages
 
     return run_stages(model.ego_stages(), EgoInput(wire, record_len, T_ego_agent, agent_types,
-                                                  time_delay))
+                                                  time_delay, footprints))
 
 
 OWN_SUFFIX = "feature_own"     # an agent's whole map for its own ego (selective methods)
@@ -98,4 +101,5 @@ class IntermediateStrategy(Strategy):
         wire = encode_batch(model, batch.points, int(rl.sum()), model.ego_rows(rl))
         delay = getattr(batch, "time_delay", None)     # set by simulated / evaluated latency
         return fuse_batch(model, wire, rl, batch.T_ego_agent, getattr(batch, "agent_types", None),
-                          None if delay is None else delay.to(rl.device))
+                          None if delay is None else delay.to(rl.device),
+                          recorded_footprints(batch))

@@ -13,18 +13,29 @@ import numpy as np
 
 from v2x_ahd_ros.geometry import transform_boxes
 
-from .base import AgentSweep, Contribution, Payload, Shared, Strategy, register_strategy
+from .base import (
+    AgentSweep,
+    Contribution,
+    Payload,
+    Shared,
+    Strategy,
+    recorded_footprints,
+    register_strategy,
+)
 from .intermediate import all_own, encode_batch, fuse_batch
 
 
 def merge_boxes(dets: Sequence[tuple[np.ndarray, np.ndarray]], T_ego_agent: np.ndarray,
                 head_cfg: Any, grid: Any, z_shift: float = 0.0, *, ego_vehicle: bool = True,
+                footprint: np.ndarray | None = None,
                 stats: dict[str, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Each agent's (boxes (K, 7), scores (K,)) in its own frame -> moved by its T_ego_agent
     (A, 4, 4), shifted by ``z_shift`` into the height-normalized ego frame (post-processing's
     z-range test lives there), post-processed together, shifted back. float64 numpy out.
     ``ego_vehicle`` False (a roadside-unit ego) skips the ego-footprint filter; ``stats`` gets
-    ``on_ego_footprint`` += the boxes it dropped."""
+    ``on_ego_footprint`` += the boxes it dropped; ``footprint`` (1, 7): the ego's own vehicle
+    as recorded, in the post-processing's (height-normalized) frame, in place of the
+    configured one."""
     from v2x_ahd_ros.model.postprocess import postprocess
 
     moved = [transform_boxes(T, np.asarray(b, np.float64).reshape(-1, 7))
@@ -36,7 +47,7 @@ def merge_boxes(dets: Sequence[tuple[np.ndarray, np.ndarray]], T_ego_agent: np.n
         return boxes.reshape(0, 7), scores.reshape(0)
     boxes[:, 2] += z_shift
     boxes, scores = postprocess(boxes, scores, head_cfg, grid, ego_vehicle=ego_vehicle,
-                                stats=stats)
+                                footprint=footprint, stats=stats)
     boxes = np.array(boxes, dtype=np.float64).reshape(-1, 7)
     boxes[:, 2] -= z_shift
     return boxes, np.asarray(scores, dtype=np.float64).reshape(-1)
@@ -82,12 +93,13 @@ class LateStrategy(Strategy):
         T[:, 2, 3] = 0.0
         ego_types = [0] * len(rl) if types is None else \
             types.cpu()[torch.cumsum(rl, 0).cpu() - rl.cpu()].tolist()
+        fps = recorded_footprints(batch) or [None] * len(ego_types)
         out, s0 = [], 0
-        for k, ego_type in zip(rl.tolist(), ego_types, strict=True):
+        for k, ego_type, fp in zip(rl.tolist(), ego_types, fps, strict=True):
             dets = [(d.boxes.detach().cpu().double().numpy(), d.scores.detach().cpu().numpy())
                     for d in per_agent[s0:s0 + k]]
             bx, sc = merge_boxes(dets, T[s0:s0 + k], model.cfg.head, model.grid,
-                                 ego_vehicle=int(ego_type) != 1)
+                                 ego_vehicle=int(ego_type) != 1, footprint=fp)
             out.append(Detections(torch.as_tensor(bx, dtype=torch.float32, device=dev),
                                   torch.as_tensor(sc, dtype=torch.float32, device=dev)))
             s0 += k

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from .base import AgentSweep, Contribution, Shared, register_strategy
+from .base import AgentSweep, Contribution, Shared, recorded_footprints, register_strategy
 from .intermediate import IntermediateStrategy, all_own, encode_batch, feature_fields, fuse_batch
 
 
@@ -47,4 +47,5 @@ class NoneStrategy(IntermediateStrategy):
         return fuse_batch(model, encode_batch(model, pts, bsz, all_own(bsz, dev)),
                           torch.ones_like(rl),
                           torch.eye(4, device=dev).expand(bsz, 4, 4),
-                          None if types is None else types.to(dev)[start])
+                          None if types is None else types.to(dev)[start],
+                          footprints=recorded_footprints(batch))
