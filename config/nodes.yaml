@@ -28,6 +28,15 @@
     # torch CPU threads (0: torch default); with several nodes on a few cores, 1 each avoids
     # contention [0..256]
     threads: 1
+    # m, this agent's own car for the ego-footprint filter (a box on it is dropped,
+    # on_ego_footprint); 0: the checkpoint's head.ego_footprint_lw [0..50]
+    footprint_length: 0.0
+    # m, see footprint_length [0..10]
+    footprint_width: 0.0
+    # m, the car's centre ahead of the sensor (with footprint_length > 0) [-25..25]
+    footprint_center_x: 0.0
+    # m, the car's centre left of the sensor [-5..5]
+    footprint_center_y: 0.0
     # cloud topic (empty: /<agent>/lidar/points)
     points_topic: ""
     # pose: PoseStamped on pose_topic; tf: the chain world_frame -> sensor_frame from /tf +
@@ -120,6 +129,15 @@
     device: auto
     # torch CPU threads (0: torch default) [0..256]
     threads: 1
+    # m, this agent's own car for the ego-footprint filter (a box on it is dropped,
+    # on_ego_footprint); 0: the checkpoint's head.ego_footprint_lw [0..50]
+    footprint_length: 0.0
+    # m, see footprint_length [0..10]
+    footprint_width: 0.0
+    # m, the car's centre ahead of the sensor (with footprint_length > 0) [-25..25]
+    footprint_center_x: 0.0
+    # m, the car's centre left of the sensor [-5..5]
+    footprint_center_y: 0.0
     # expected agents (ego included or not); empty = the trust file's agents (with accept_unsigned
     # and no trust file: every agent whose topic is discovered)
     agents: [""]

@@ -225,3 +225,32 @@ def test_offline_paths_take_each_egos_recorded_box() -> None:
         boxes, _ = merge_boxes([(np.zeros((0, 7)), np.zeros(0)), (seen, np.array([0.9]))], T,
                                V2.head, V2.grid, footprint=fp)
         assert len(boxes) == n
+
+
+def test_node_footprint_parameters_replace_the_checkpoints() -> None:
+    """A team's car is not the checkpoint's: the nodes' footprint_* parameters set it in the
+    runner (weights and model id unchanged), and the filter then drops what lies on that car."""
+    import types
+
+    import torch
+
+    from v2x_ahd_ros.runtime.model_runner import ModelRunner
+    from v2x_ahd_ros.runtime.params import FusionNodeParams, footprint_of
+
+    ckpt = ROOT / "checkpoints" / "compact_v2.pt"
+    assert footprint_of(FusionNodeParams(ego_id="cav_0", checkpoint=str(ckpt))) is None
+    car = footprint_of(types.SimpleNamespace(footprint_length=4.5, footprint_width=2.15,
+                                             footprint_center_x=0.0, footprint_center_y=0.0))
+    assert car == (4.5, 2.15, 0.0, 0.0)
+    with pytest.raises(ValueError, match="footprint_width"):
+        footprint_of(types.SimpleNamespace(footprint_length=4.5, footprint_width=0.0,
+                                           footprint_center_x=0.0, footprint_center_y=0.0))
+    stored = ModelRunner.from_checkpoint(ckpt, device="cpu")
+    mine = ModelRunner.from_checkpoint(ckpt, device="cpu", ego_footprint=car)
+    assert mine.model_id == stored.model_id
+    assert mine.cfg.head.ego_footprint_lw == (4.5, 2.15) == mine.model.cfg.head.ego_footprint_lw
+    assert stored.cfg.head.ego_footprint_lw == (4.8, 2.0)
+    for runner, n in ((stored, 1), (mine, 0)):
+        head = _head_with_boxes(runner.model, OVERLAPPING)
+        with torch.no_grad():
+            assert len(runner.model.predict(head)[0]) == n

@@ -72,7 +72,7 @@ from v2x_ahd_ros.nodes import (
 from v2x_ahd_ros.runtime.cloud_intake import CloudRejected, parse_cloud, subsample_raw
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
 from v2x_ahd_ros.runtime.encoder_core import EncoderCore, EncoderOutput, EncoderParams
-from v2x_ahd_ros.runtime.params import EncoderNodeParams
+from v2x_ahd_ros.runtime.params import EncoderNodeParams, footprint_of
 from v2x_ahd_ros.runtime.worker import CoreWorker
 from v2x_ahd_ros.security.plausibility import PlausibilityError, check_pose
 from v2x_ahd_ros.strategy import get_strategy
@@ -129,7 +129,8 @@ class EncoderNode(ManagedNode):
             from v2x_ahd_ros.runtime.model_runner import ModelRunner
 
             runner = ModelRunner.from_checkpoint(v.checkpoint, device=v.device,
-                                                 threads=int(v.threads) or None)
+                                                 threads=int(v.threads) or None,
+                                                 ego_footprint=footprint_of(v))
         self.core = EncoderCore(self.params, runner, self.diag)
         if runner is not None:
             runner.warmup(self.strategy.agent_warmup)

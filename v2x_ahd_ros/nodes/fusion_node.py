@@ -56,7 +56,7 @@ from v2x_ahd_ros.nodes import (
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
 from v2x_ahd_ros.runtime.fusion_core import FusionCore, FusionOutput, FusionParams
 from v2x_ahd_ros.runtime.markers import build_marker_array, marker_dicts
-from v2x_ahd_ros.runtime.params import FusionNodeParams
+from v2x_ahd_ros.runtime.params import FusionNodeParams, footprint_of
 from v2x_ahd_ros.runtime.params import schema as param_schema
 from v2x_ahd_ros.strategy import get_strategy
 
@@ -107,7 +107,8 @@ class FusionNode(ManagedNode):
         from v2x_ahd_ros.security.gate import TrustGate, TrustParams
 
         runner = ModelRunner.from_checkpoint(v.checkpoint, device=v.device,
-                                             threads=int(v.threads) or None)
+                                             threads=int(v.threads) or None,
+                                             ego_footprint=footprint_of(v))
         log = self.get_logger()
         # Raises (configure fails) without a trust file unless accept_unsigned (logged loudly).
         self.gate = TrustGate(

@@ -23,6 +23,7 @@ probe run.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,18 @@ import torch
 from v2x_ahd_ros.features import FeatureSpec, wire_roundtrip
 from v2x_ahd_ros.model.stages import EgoInput, Timings, run_stages
 
-__all__ = ["ModelRunner", "Timings", "resolve_device"]
+__all__ = ["ModelRunner", "Timings", "resolve_device", "with_ego_footprint"]
+
+
+def with_ego_footprint(cfg: Any, footprint: Sequence[float]) -> Any:
+    """``cfg`` with ``head.ego_footprint_lw`` / ``ego_footprint_xy`` set from (length, width,
+    centre x, centre y) in m, sensor frame (the weights and the model id do not change)."""
+    lw = (float(footprint[0]), float(footprint[1]))
+    xy = (float(footprint[2]), float(footprint[3]))
+    if min(lw) <= 0:
+        raise ValueError(f"ego footprint: length and width must be > 0, got {lw}")
+    return dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, ego_footprint_lw=lw,
+                                                             ego_footprint_xy=xy))
 
 
 def resolve_device(name: str) -> torch.device:
@@ -64,10 +76,17 @@ class ModelRunner:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, device: str = "auto",
-                        threads: int | None = None) -> ModelRunner:
+                        threads: int | None = None,
+                        ego_footprint: Sequence[float] | None = None) -> ModelRunner:
+        """``ego_footprint`` (length, width, centre x, centre y in m, sensor frame): this
+        agent's own car, in place of the checkpoint's ``head.ego_footprint_lw`` / ``_xy`` (the
+        car is a fact of the deployment, not of the model). None or a length of 0: as stored."""
         from v2x_ahd_ros.model.checkpoint import load_checkpoint
 
         model, cfg, info = load_checkpoint(str(path), map_location="cpu")
+        if ego_footprint is not None and float(ego_footprint[0]) > 0:
+            cfg = with_ego_footprint(cfg, ego_footprint)
+            model.cfg = cfg
         runner = cls(model, cfg, device=device, model_id=str(info["model_id"]), threads=threads)
         runner.envelopes = info.get("envelopes")     # feature value ranges (plausibility)
         return runner

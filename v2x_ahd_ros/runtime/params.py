@@ -38,7 +38,7 @@ from v2x_ahd_ros.strategy import available_strategies
 
 __all__ = ["BUILTIN_PARAMS", "EncoderNodeParams", "FusionNodeParams", "ParamSpec", "SCHEMAS",
            "check_params_file", "check_value", "check_values", "core_param", "markdown_table",
-           "param", "params_yaml", "schema", "write_generated"]
+           "footprint_of", "param", "params_yaml", "schema", "write_generated"]
 
 REPO = Path(__file__).resolve().parents[2]
 # Declared by rclpy itself on every node; allowed in any params file.
@@ -116,6 +116,15 @@ class EncoderNodeParams:
     device: str = param("auto", f"torch device: {_DEVICE}")
     threads: int = param(1, "torch CPU threads (0: torch default); with several nodes on a few "
                             "cores, 1 each avoids contention", range=(0, 256))
+    footprint_length: float = param(0.0, "m, this agent's own car for the ego-footprint "
+                                         "filter (a box on it is dropped, `on_ego_footprint`); "
+                                         "0: the checkpoint's `head.ego_footprint_lw`",
+                                    range=(0.0, 50.0))
+    footprint_width: float = param(0.0, "m, see `footprint_length`", range=(0.0, 10.0))
+    footprint_center_x: float = param(0.0, "m, the car's centre ahead of the sensor (with "
+                                           "`footprint_length` > 0)", range=(-25.0, 25.0))
+    footprint_center_y: float = param(0.0, "m, the car's centre left of the sensor",
+                                      range=(-5.0, 5.0))
     points_topic: str = param("", "cloud topic (empty: `/<agent>/lidar/points`)")
     pose_source: str = param("pose", "`pose`: PoseStamped on `pose_topic`; `tf`: the chain "
                                      "`world_frame` -> `sensor_frame` from /tf + /tf_static at "
@@ -203,6 +212,15 @@ class FusionNodeParams:
                                 "head thresholds in late mode)", required=True)
     device: str = param("auto", f"torch device: {_DEVICE}")
     threads: int = param(1, "torch CPU threads (0: torch default)", range=(0, 256))
+    footprint_length: float = param(0.0, "m, this agent's own car for the ego-footprint "
+                                         "filter (a box on it is dropped, `on_ego_footprint`); "
+                                         "0: the checkpoint's `head.ego_footprint_lw`",
+                                    range=(0.0, 50.0))
+    footprint_width: float = param(0.0, "m, see `footprint_length`", range=(0.0, 10.0))
+    footprint_center_x: float = param(0.0, "m, the car's centre ahead of the sensor (with "
+                                           "`footprint_length` > 0)", range=(-25.0, 25.0))
+    footprint_center_y: float = param(0.0, "m, the car's centre left of the sensor",
+                                      range=(-5.0, 5.0))
     agents: list[str] = core_param(FusionParams, "agents", "expected agents (ego included or "
                                    "not); empty = the trust file's agents (with "
                                    "`accept_unsigned` and no trust file: every agent whose "
@@ -258,6 +276,18 @@ class FusionNodeParams:
                                   "sensors)", range=(-1.0, 3600.0))
     max_position_m: float = param(_TRUST.max_position_m, "m; a shared pose farther from the map "
                                   "origin is refused (`position_bound`)", range=_POSITION)
+
+
+def footprint_of(values: Any) -> tuple[float, float, float, float] | None:
+    """(length, width, centre x, centre y) of a node's ``footprint_*`` parameters, or None when
+    ``footprint_length`` is 0 (the checkpoint's footprint stays). A length without a width is
+    refused: half a car is not a footprint."""
+    length, width = float(values.footprint_length), float(values.footprint_width)
+    if length <= 0:
+        return None
+    if width <= 0:
+        raise ValueError(f"footprint_width must be > 0 with footprint_length {length:g}")
+    return length, width, float(values.footprint_center_x), float(values.footprint_center_y)
 
 
 SCHEMAS: dict[str, type] = {"encoder_node": EncoderNodeParams, "fusion_node": FusionNodeParams}
