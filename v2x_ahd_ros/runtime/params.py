@@ -96,6 +96,23 @@ _POSITION = (1.0, 1e12)
 _TRUST = TrustParams()
 
 
+# The agent's own car (both nodes: the ego's fusion, and each agent's own boxes in late mode).
+_OWN_CAR = {
+    "footprint_length": ("m, this agent's own car for the ego-footprint filter (a box on it is "
+                         "dropped, `on_ego_footprint`); 0: the checkpoint's "
+                         "`head.ego_footprint_lw`", (0.0, 50.0)),
+    "footprint_width": ("m, see `footprint_length`", (0.0, 10.0)),
+    "footprint_center_x": ("m, the car's centre ahead of the sensor (with `footprint_length` "
+                           "> 0)", (-25.0, 25.0)),
+    "footprint_center_y": ("m, the car's centre left of the sensor", (-5.0, 5.0)),
+}
+
+
+def _own_car(name: str) -> Any:
+    description, rng = _OWN_CAR[name]
+    return param(0.0, description, range=rng)
+
+
 @dataclass
 class EncoderNodeParams:
     """``encoder_node``: one per vehicle / roadside unit (docs/nodes.md)."""
@@ -116,15 +133,10 @@ class EncoderNodeParams:
     device: str = param("auto", f"torch device: {_DEVICE}")
     threads: int = param(1, "torch CPU threads (0: torch default); with several nodes on a few "
                             "cores, 1 each avoids contention", range=(0, 256))
-    footprint_length: float = param(0.0, "m, this agent's own car for the ego-footprint "
-                                         "filter (a box on it is dropped, `on_ego_footprint`); "
-                                         "0: the checkpoint's `head.ego_footprint_lw`",
-                                    range=(0.0, 50.0))
-    footprint_width: float = param(0.0, "m, see `footprint_length`", range=(0.0, 10.0))
-    footprint_center_x: float = param(0.0, "m, the car's centre ahead of the sensor (with "
-                                           "`footprint_length` > 0)", range=(-25.0, 25.0))
-    footprint_center_y: float = param(0.0, "m, the car's centre left of the sensor",
-                                      range=(-5.0, 5.0))
+    footprint_length: float = _own_car("footprint_length")
+    footprint_width: float = _own_car("footprint_width")
+    footprint_center_x: float = _own_car("footprint_center_x")
+    footprint_center_y: float = _own_car("footprint_center_y")
     points_topic: str = param("", "cloud topic (empty: `/<agent>/lidar/points`)")
     pose_source: str = param("pose", "`pose`: PoseStamped on `pose_topic`; `tf`: the chain "
                                      "`world_frame` -> `sensor_frame` from /tf + /tf_static at "
@@ -212,15 +224,10 @@ class FusionNodeParams:
                                 "head thresholds in late mode)", required=True)
     device: str = param("auto", f"torch device: {_DEVICE}")
     threads: int = param(1, "torch CPU threads (0: torch default)", range=(0, 256))
-    footprint_length: float = param(0.0, "m, this agent's own car for the ego-footprint "
-                                         "filter (a box on it is dropped, `on_ego_footprint`); "
-                                         "0: the checkpoint's `head.ego_footprint_lw`",
-                                    range=(0.0, 50.0))
-    footprint_width: float = param(0.0, "m, see `footprint_length`", range=(0.0, 10.0))
-    footprint_center_x: float = param(0.0, "m, the car's centre ahead of the sensor (with "
-                                           "`footprint_length` > 0)", range=(-25.0, 25.0))
-    footprint_center_y: float = param(0.0, "m, the car's centre left of the sensor",
-                                      range=(-5.0, 5.0))
+    footprint_length: float = _own_car("footprint_length")
+    footprint_width: float = _own_car("footprint_width")
+    footprint_center_x: float = _own_car("footprint_center_x")
+    footprint_center_y: float = _own_car("footprint_center_y")
     agents: list[str] = core_param(FusionParams, "agents", "expected agents (ego included or "
                                    "not); empty = the trust file's agents (with "
                                    "`accept_unsigned` and no trust file: every agent whose "
