@@ -16,6 +16,8 @@ from v2x_ahd_ros.model.detector import V2XAHD
 from v2x_ahd_ros.model.head import HeadOutput
 from v2x_ahd_ros.model.losses import detection_loss
 from v2x_ahd_ros.model.targets import (
+    anchor_direction,
+    apply_anchor_direction,
     apply_direction,
     assign_targets,
     decode_boxes,
@@ -195,3 +197,46 @@ def test_rotated_matching_keeps_every_gt_covered_in_a_dense_scene() -> None:
 def test_unknown_matching_is_refused() -> None:
     with pytest.raises(ValueError, match="matching"):
         AnchorConfig(matching="nearest")
+
+
+def test_anchor_relative_direction_resolves_the_half_turn_near_its_anchor() -> None:
+    """dir_target "anchor": the label says along / against the anchor; anywhere short of 90
+    degrees off the anchor's axis (so every match) it decodes back to the true heading, and a
+    vehicle at 45 degrees on the 45-degree anchor has no bin edge next to it ("global" has)."""
+    yaw = torch.linspace(-math.pi, math.pi, 73)[:-1]
+    for anchor_rot in V2.anchors.rotations:
+        a = torch.full_like(yaw, anchor_rot)
+        near = torch.cos(2 * (yaw - a)) > math.cos(math.radians(170))   # < 85 deg off axis
+        labels = anchor_direction(yaw, a)
+        for r in (yaw - a, yaw - a + math.pi):                # the sine loss's two solutions
+            out = apply_anchor_direction(r + a, labels, a)
+            err = torch.remainder(out - yaw + math.pi, 2 * math.pi) - math.pi
+            assert err[near].abs().max() < 1e-4
+    diag = torch.tensor([math.radians(44.0), math.radians(46.0)])
+    a45 = torch.full_like(diag, math.pi / 4)
+    assert anchor_direction(diag, a45).tolist() == [0, 0]
+    assert direction_bin(diag, V2.head.dir_offset).tolist() == [1, 0]
+
+
+def test_anchor_relative_direction_targets_and_decoding() -> None:
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(V2, grid=GridSpec(x_range=(-12.8, 12.8), y_range=(-6.4, 6.4),
+                                                z_range=(-3.0, 3.0), voxel=(0.4, 0.4)),
+                              head=dataclasses.replace(V2.head, dir_target="anchor"))
+    model = V2XAHD(cfg, with_teacher=False)
+    gt = torch.tensor([[2.0, 1.0, -1.0, 4.4, 1.8, 1.5, math.pi - 0.1]])   # against anchor 0
+    t = model.targets([gt])
+    pos = t.labels[0] == 1
+    rot = model.anchors.reshape(-1, 7)[pos, 6]
+    assert t.dir[0][pos][rot.abs() < 1e-6].tolist() and \
+        set(t.dir[0][pos][rot.abs() < 1e-6].tolist()) == {1}
+    h, w = cfg.feature_hw
+    out = model.head(torch.randn(1, model.fusion.out_channels, h, w))
+    with torch.no_grad():
+        b1, _ = model.decode(out)
+        swapped = out.dir.view(1, -1, 2, h, w).flip(2).view_as(out.dir)
+        b2, _ = model.decode(HeadOutput(out.cls, out.reg, swapped))
+    d = torch.remainder(b2[..., 6] - b1[..., 6], 2 * math.pi)
+    assert torch.allclose(d, torch.full_like(d, math.pi), atol=1e-4)
+    with pytest.raises(ValueError, match="dir_target"):
+        dataclasses.replace(V2.head, dir_target="front")

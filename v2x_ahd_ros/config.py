@@ -207,6 +207,7 @@ class FusionConfig:
 
 
 ANCHOR_MATCHING = ("enclosing", "rotated")
+DIR_TARGETS = ("global", "anchor")
 
 
 @dataclass(frozen=True)
@@ -267,6 +268,11 @@ class HeadConfig:
     max_detections: int = 100
     max_box_extent: float = 6.0
     dir_offset: float = math.pi / 4   # direction bins are [off, off+pi) and [off+pi, off+2pi)
+    # What the direction bin says (model/targets.py): "global" (the peers': which half turn,
+    # from ``dir_offset``, the yaw lies in) or "anchor" (whether the vehicle faces along its
+    # anchor's heading or against it: no bin boundary inside any anchor's matches, which
+    # "global" has at the 45-degree anchor with dir_offset pi/4).
+    dir_target: str = "global"
     # The ego vehicle's own footprint (l, w) in its sensor frame, centred at ``ego_footprint_xy``
     # (box centre relative to the sensor, x forward): a vehicle ego's detection that covers it
     # by more than ``ego_overlap`` of the smaller box is dropped (model/ego_footprint.py).
@@ -276,6 +282,8 @@ class HeadConfig:
     ego_overlap: float = 0.2
 
     def __post_init__(self) -> None:
+        if self.dir_target not in DIR_TARGETS:
+            raise ConfigError(f"dir_target: must be one of {DIR_TARGETS}, got {self.dir_target!r}")
         if not 0.0 <= self.score_threshold < 1.0:
             raise ConfigError(f"score_threshold: must lie in [0, 1), got {self.score_threshold}")
         if not 0.0 < self.nms_iou <= 1.0:

@@ -32,7 +32,13 @@ from .losses import detection_loss
 from .pillars import Pillars
 from .postprocess import postprocess
 from .stages import AgentState, EgoInput, Stage, Warped, run_stages
-from .targets import Targets, apply_direction, assign_targets, decode_boxes
+from .targets import (
+    Targets,
+    apply_anchor_direction,
+    apply_direction,
+    assign_targets,
+    decode_boxes,
+)
 
 if TYPE_CHECKING:
     from ..data.dataset import CoopBatch
@@ -234,8 +240,12 @@ class V2XAHD(nn.Module):
         cls, reg, dr = head_out.flat()
         boxes = decode_boxes(reg.float(), self.anchors)
         if dr is not None:
-            boxes[..., 6] = apply_direction(boxes[..., 6], dr.argmax(dim=-1),
-                                            self.cfg.head.dir_offset)
+            if self.cfg.head.dir_target == "anchor":
+                boxes[..., 6] = apply_anchor_direction(boxes[..., 6], dr.argmax(dim=-1),
+                                                       self.anchors[..., 6])
+            else:
+                boxes[..., 6] = apply_direction(boxes[..., 6], dr.argmax(dim=-1),
+                                                self.cfg.head.dir_offset)
         return boxes, torch.sigmoid(cls.float())
 
     @torch.no_grad()
@@ -283,7 +293,8 @@ class V2XAHD(nn.Module):
 
     def targets(self, gt_boxes: list[Tensor]) -> Targets:
         return assign_targets(self.anchors, [g.to(self.anchors.device) for g in gt_boxes],
-                              self.cfg.anchors, self.cfg.head.dir_offset)
+                              self.cfg.anchors, self.cfg.head.dir_offset,
+                              self.cfg.head.dir_target)
 
     def forward_train(self, batch: CoopBatch) -> TrainOutput:
         cfg = self.cfg

@@ -90,6 +90,19 @@ def direction_bin(yaw: Tensor, dir_offset: float) -> Tensor:
     return torch.floor(rot / math.pi).clamp(0, 1).long()
 
 
+def anchor_direction(yaw: Tensor, anchor_yaw: Tensor) -> Tensor:
+    """0 if a box of ``yaw`` faces along its anchor's heading (within 90 degrees), else 1."""
+    return (torch.cos(yaw - anchor_yaw) < 0).long()
+
+
+def apply_anchor_direction(yaw: Tensor, dir_label: Tensor, anchor_yaw: Tensor) -> Tensor:
+    """Fold a regressed yaw to within 90 degrees of its anchor's heading, then turn it by pi
+    where ``dir_label`` says the box faces against the anchor; result in [-pi, pi)."""
+    rot = limit_period(yaw - anchor_yaw, 0.5, math.pi)
+    out = anchor_yaw + rot + math.pi * dir_label.to(yaw.dtype)
+    return limit_period(out, 0.5, 2 * math.pi)
+
+
 def apply_direction(yaw: Tensor, dir_label: Tensor, dir_offset: float) -> Tensor:
     """Fold a regressed yaw into the half turn that ``dir_label`` selects; result in [-pi, pi)."""
     rot = limit_period(yaw - dir_offset, 0.0, math.pi)
@@ -132,8 +145,11 @@ def force_match(iou: Tensor) -> Tensor:
 
 
 def assign_targets(anchors: Tensor, gt_boxes: list[Tensor], cfg: AnchorConfig,
-                   dir_offset: float) -> Targets:
+                   dir_offset: float, dir_target: str = "global") -> Targets:
     """Targets for flattened (M, 7) anchors and one (K_b, 7) GT tensor per sample.
+
+    ``dir_target`` (``HeadConfig.dir_target``): "global" bins from ``dir_offset``, or "anchor"
+    (``anchor_direction``: along or against the matched anchor's heading).
 
     Every GT box that overlaps any anchor gets at least one positive anchor (``force_match``).
     """
@@ -165,7 +181,8 @@ def assign_targets(anchors: Tensor, gt_boxes: list[Tensor], cfg: AnchorConfig,
             lab[pos] = 1
             matched = gt[best_gt[pos]]
             reg[pos] = encode_boxes(matched, anchors[pos])
-            dr[pos] = direction_bin(matched[:, 6], dir_offset)
+            dr[pos] = (anchor_direction(matched[:, 6], anchors[pos, 6]) if dir_target == "anchor"
+                       else direction_bin(matched[:, 6], dir_offset))
         labels.append(lab)
         regs.append(reg)
         dirs.append(dr)
