@@ -28,11 +28,15 @@ __all__ = ["cover_fraction", "ego_box_index", "footprint_box", "on_footprint",
            "split_on_footprint"]
 
 
-def footprint_box(head_cfg: Any) -> np.ndarray | None:
-    """(1, 7) footprint box of ``HeadConfig`` (z 0, height 1: BEV only), or None when off."""
+def footprint_box(head_cfg: Any, recorded: np.ndarray | None = None) -> np.ndarray | None:
+    """(1, 7) footprint box of ``HeadConfig`` (z 0, height 1: BEV only), or None when off.
+    ``recorded`` (the ego's own box as recorded, offline) replaces the configured size and
+    place; the configured footprint still switches the filter on or off."""
     lw = tuple(float(v) for v in head_cfg.ego_footprint_lw)
     if min(lw) <= 0:
         return None
+    if recorded is not None and np.asarray(recorded).size:
+        return np.asarray(recorded, dtype=np.float64).reshape(-1, 7)[:1]
     x, y = (float(v) for v in head_cfg.ego_footprint_xy)
     return np.array([[x, y, 0.0, lw[0], lw[1], 1.0, 0.0]])
 

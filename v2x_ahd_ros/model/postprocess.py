@@ -66,13 +66,10 @@ def postprocess_indices(
     keep &= np.all(ext <= cfg.max_box_extent, axis=1)
     z0, z1 = grid.z_range
     keep &= (b[:, 2] - b[:, 5] / 2 >= z0) & (b[:, 2] + b[:, 5] / 2 <= z1)
-    own = footprint_box(cfg) if ego_vehicle else None
-    if own is not None and footprint is not None and np.asarray(footprint).size:
-        own = np.asarray(footprint, dtype=np.float64).reshape(-1, 7)[:1]
-    footprint = own
-    if footprint is not None and keep.any():
+    own = footprint_box(cfg, footprint) if ego_vehicle else None
+    if own is not None and keep.any():
         on_ego = np.zeros_like(keep)
-        on_ego[keep] = on_footprint(b[keep], footprint, cfg.ego_overlap)
+        on_ego[keep] = on_footprint(b[keep], own, cfg.ego_overlap)
         keep &= ~on_ego
         if stats is not None:
             stats["on_ego_footprint"] = stats.get("on_ego_footprint", 0) + int(on_ego.sum())
