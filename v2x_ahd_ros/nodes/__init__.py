@@ -335,7 +335,8 @@ def diagnostic_array(node: Node, diag: Diagnostics, hardware_id: str,
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
     """rclpy.init, build the node, spin until Ctrl-C / shutdown, clean up; exit status.
 
-    0 after an orderly stop, 2 when the node could not be built (bad parameters, checkpoint).
+    0 after an orderly stop (however the shutdown races rclpy's executor), 2 when the node could
+    not be built (bad parameters, checkpoint); an error while the context is still up propagates.
     """
     # A node that hangs on shutdown gets SIGUSR1 from the launcher before SIGKILL: the
     # tracebacks of all its threads then show in its log, where it hung.
@@ -348,12 +349,20 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ValueError, RuntimeError, FileNotFoundError) as exc:
-        if node is None:      # construction failed: say why, exit non-zero
+    except Exception as exc:
+        if node is None and isinstance(exc, (ValueError, RuntimeError, FileNotFoundError)):
             print(f"[{factory.__name__}] cannot start: {exc}", file=sys.stderr, flush=True)
-            code = 2
-        else:
+            code = 2      # construction failed (bad parameters, checkpoint): say why
+        elif rclpy.ok():
             raise
+        else:
+            # rclpy's signal handler shuts the context down from another thread, so a SIGINT
+            # or SIGTERM landing while the executor builds its wait set surfaces as RCLError
+            # "context is not valid" (or an AttributeError on the guard it just released)
+            # instead of ExternalShutdownException (ros2/ros2cli#854). After a shutdown that
+            # is an orderly stop, said in one line; with the context still up it propagates.
+            print(f"[{factory.__name__}] stopped; rclpy raised during shutdown: {exc!r}",
+                  file=sys.stderr, flush=True)
     finally:
         if node is not None:
             node.destroy_node()
