@@ -3,6 +3,7 @@ latency, report), its resume, the evaluation conditions and the 8-hour schedule.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -12,7 +13,7 @@ import pytest
 
 from v2x_ahd_ros.benchmark.cli import main as bench_main
 from v2x_ahd_ros.benchmark.cli import schedule
-from v2x_ahd_ros.benchmark.plan import METHODS, build_plan
+from v2x_ahd_ros.benchmark.plan import METHODS, PRETRAIN_FACTOR, build_plan
 from v2x_ahd_ros.data.conditions import delayed_samples, with_pose_noise
 from v2x_ahd_ros.model.fusion import available_fusions
 
@@ -45,6 +46,18 @@ def test_quick_benchmark_writes_every_table(quick):
                for t in res["trains"]}
     assert {"fcooper", "att", "v2vnet", "disconet", "v2xvit", "where2comm", "v2xahd"} <= fusions
     assert len(available_fusions()) == 7
+    # Warm start: the pre_* runs trained first (PRETRAIN_FACTOR x the iterations), every
+    # other run started from them (what it took is in its warm_start.json and its command).
+    for tid, t in res["trains"].items():
+        if tid.startswith("pre_"):
+            assert t["iterations"] == 2 * PRETRAIN_FACTOR and "init_from" not in t["command"]
+            continue
+        assert t["iterations"] == 2 and "train.init_from=" in t["command"], tid
+        ws = json.loads((out / "runs" / tid / "warm_start.json").read_text())
+        assert ws["loaded"]["student.backbone"] > 0 and ws["loaded"]["compressor.encoder"] > 0
+    ws = json.loads((out / "runs" / "v2xahd" / "warm_start.json").read_text())
+    assert ws["loaded"]["teacher.backbone"] > 0           # the teacher from pre_early
+    assert any(m.startswith("fusion.") for m in ws["kept"])     # MSA: nothing to take it from
     # Bytes: none shares nothing, where2comm's sparse messages are smaller than dense MSA's.
     assert evals["none"]["bytes_per_message"] == 0
     assert 0 < evals["where2comm"]["bytes_per_message"] < evals["v2xahd"]["bytes_per_message"]
@@ -150,24 +163,42 @@ def test_offline_intermediate_fusion_hands_the_delays_to_the_model(quick):
 
 def test_schedule_fits_eight_hours():
     plan = build_plan()
-    assert len(plan.trains) == 24 and len({e.id for e in plan.evals}) == len(plan.evals)
+    pre = [t for t, r in plan.trains.items() if r.pretrain]
+    assert sorted(pre) == ["pre_early", "pre_early_pointpillar", "pre_none",
+                           "pre_none_pointpillar"]
+    assert len(plan.trains) == 28 and len({e.id for e in plan.evals}) == len(plan.evals)
     runs = {t: {"loop_s_per_iter": 1.0, "startup_s": 10.0} for t in plan.trains}
     n_evals = len({(e.train, e.strategy, e.condition[0]) for e in plan.evals})
     assert n_evals < len(plan.evals)          # shared checkpoints are evaluated once
     for jobs in (1, 2):
         measured = {"jobs": jobs, "runs": runs, "eval_s_per_sample": 0.5}
         iters, text = schedule(measured, 200, 8 * 3600, data_s=1800)
-        # every run's iterations + start-ups + evaluations, shared by `jobs` processes
+        # every run's iterations (a warm-start source's PRETRAIN_FACTOR times as many) +
+        # start-ups + evaluations, shared by `jobs` processes
+        per_iter = (24 + 4 * PRETRAIN_FACTOR) / jobs
         evals_s = n_evals * 200 * 0.5 / jobs
-        assert iters == int((8 * 3600 - 1800 - evals_s - 24 * 10.0 / jobs) / (24 / jobs))
+        assert iters == int((8 * 3600 - 1800 - evals_s - 28 * 10.0 / jobs) / per_iter)
         assert f"{iters} iterations per run" in text
-        wall = (24 * (iters * 1.0 + 10.0)) / jobs + evals_s + 1800
-        assert 8 * 3600 - 24 / jobs <= wall <= 8 * 3600
+        assert f"of {PRETRAIN_FACTOR * iters} iterations each" in text
+        wall = iters * per_iter + 28 * 10.0 / jobs + evals_s + 1800
+        assert 8 * 3600 - per_iter <= wall <= 8 * 3600
+
+
+def test_every_table_run_starts_from_the_warm_start_sources_of_its_backbone():
+    plan = build_plan()
+    for tid, run in plan.trains.items():
+        if run.pretrain:
+            assert run.init_from == () and tid.startswith("pre_")
+            continue
+        pp = "_pointpillar" if tid.endswith("_pointpillar") else ""
+        teacher = "pre_early_pointpillar" if tid == "early_pointpillar" else "pre_early"
+        assert run.init_from == (f"pre_none{pp}", teacher), tid
 
 
 def _quick_runs(*ids: str) -> list:
+    """Runs of the quick plan, from scratch (no warm-start sources to wait for)."""
     plan = build_plan(quick=True)
-    return [plan.trains[i] for i in ids]
+    return [dataclasses.replace(plan.trains[i], init_from=()) for i in ids]
 
 
 def test_parallel_trainings_resume_a_run_cut_short(quick, tmp_path):

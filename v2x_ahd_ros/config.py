@@ -350,6 +350,11 @@ class TrainConfig:
     amp: bool = True                # only takes effect on CUDA
     grad_clip: float = 10.0         # 0 = off
     teacher_checkpoint: str = ""    # teacher_mode "frozen": checkpoint whose teacher weights load
+    # Warm start (model/checkpoint.py warm_start): before the first step, every weight takes
+    # the value of the same name and shape in the first of these checkpoints that has one;
+    # the rest (e.g. a fusion module the sources lack) keeps its initialization. A resumed run
+    # loads its own weights instead. () = train from scratch.
+    init_from: tuple[str, ...] = ()
     val_every: int = 1              # epochs between validations (the last epoch always validates)
     val_max_samples: int = 0        # 0 = the whole validation split
     # GT protocol of the validation AP (eval/evaluator.py PROTOCOLS): "opencood" = the peers'

@@ -20,6 +20,7 @@ checkout; --quick writes them under --out unless --docs is given).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import logging
@@ -28,7 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .plan import build_plan
+from .plan import PRETRAIN_FACTOR, build_plan
 from .runner import (
     count_eval_samples,
     ensure_data,
@@ -90,8 +91,10 @@ def measure(args: argparse.Namespace, data: Path) -> dict[str, Any]:
     seconds, and wall seconds per evaluated sample."""
     plan = build_plan(quick=args.quick)
     out = args.out / "measure"
-    runs = [r for tid, r in plan.trains.items()
-            if "_T" not in tid and not tid.startswith("ablation")]   # same cost as their base
+    # One run per distinct config (the others cost what their base costs), from scratch: the
+    # cost of an iteration does not depend on the starting weights.
+    runs = [dataclasses.replace(r, init_from=()) for tid, r in plan.trains.items()
+            if "_T" not in tid and not tid.startswith("ablation") and not r.pretrain]
     infos = run_trainings(runs, data, out, 1000, args.measure, "cpu", args.jobs,
                           threads=args.threads)
     res: dict[str, Any] = {"jobs": args.jobs, "iterations": args.measure, "runs": {}}
@@ -133,11 +136,19 @@ def schedule(measured: dict[str, Any], n_eval_samples: int, budget_s: float,
     runs, jobs = measured["runs"], max(1, int(measured.get("jobs", 1)))
 
     def base(tid: str) -> dict[str, float]:
-        b = tid.split("_T")[0] if "_T" in tid else ("fcooper" if tid.startswith("ablation")
-                                                    else tid)
+        b = tid.removeprefix("pre_")
+        # ablation_ahd_max: max fusion with a joint teacher, the cost of v2xahd (MSA is small)
+        b = b.split("_T")[0] if "_T" in b else ("v2xahd" if b.startswith("ablation") else b)
         return runs.get(b) or max(runs.values(), key=lambda v: v["loop_s_per_iter"])
 
-    per_iter = sum(base(t)["loop_s_per_iter"] for t in plan.trains) / jobs
+    def factor(tid: str) -> int:
+        return PRETRAIN_FACTOR if plan.trains[tid].pretrain else 1
+
+    per_iter = sum(base(t)["loop_s_per_iter"] * factor(t) for t in plan.trains) / jobs
+
+    def run_min(tid: str) -> float:
+        return (base(tid)["loop_s_per_iter"] * iters * factor(tid) + base(tid)["startup_s"]) / 60
+
     startup = sum(base(t)["startup_s"] for t in plan.trains) / jobs
     n_evals = len({(e.train, e.strategy, e.condition[0]) for e in plan.evals})   # deduplicated
     eval_s_per_sample = measured.get("eval_s_per_sample") or 0.4
@@ -152,11 +163,11 @@ def schedule(measured: dict[str, Any], n_eval_samples: int, budget_s: float,
              f"- Budget {budget_s / 3600:.1f} h = data generation ~{data_s / 60:.0f} min + "
              f"evaluation ~{eval_s / 60:.0f} min ({eval_s_per_sample:.3f} s/sample) + training "
              f"{(train_s + startup) / 60:.0f} min -> **{iters} iterations per run** "
-             f"(batch 2: {2 * iters} samples).",
-             "- Per run: " + ", ".join(
-                 f"{t} {base(t)['loop_s_per_iter']:.2f} s/it "
-                 f"~{(base(t)['loop_s_per_iter'] * iters + base(t)['startup_s']) / 60:.0f} min"
-                 for t in plan.trains) + "."]
+             f"(batch 2: {2 * iters} samples), after the warm-start sources "
+             f"({', '.join(t for t in plan.trains if plan.trains[t].pretrain)}) of "
+             f"{PRETRAIN_FACTOR * iters} iterations each.",
+             "- Per run: " + ", ".join(f"{t} {base(t)['loop_s_per_iter']:.2f} s/it ~"
+                                       f"{run_min(t):.0f} min" for t in plan.trains) + "."]
     return iters, "\n".join(lines)
 
 
@@ -240,8 +251,10 @@ def main(argv: list[str] | None = None) -> int:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     paper = args.paper or (device == "cuda" and not args.quick)
     plan = build_plan(quick=args.quick, paper=paper)
-    # --max-iters ends every run; the epoch count only has to be large enough.
-    epochs = 1 if args.quick else 1000
+    # --max-iters ends every run; the epoch count only has to be large enough (quick: its 2
+    # iterations are one epoch of the tiny split, a warm-start source's PRETRAIN_FACTOR x 2
+    # that many epochs).
+    epochs = PRETRAIN_FACTOR if args.quick else 1000
     results = run_plan(plan, data, args.out, epochs=epochs, max_iters=iters,
                        threads=args.threads, device=device, max_frames=max_frames,
                        latency_samples=args.latency_samples or (2 if args.quick else 20),

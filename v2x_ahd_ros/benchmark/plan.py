@@ -4,6 +4,15 @@ A *training run* is one ``v2x-ahd-train`` call (one checkpoint); an *evaluation*
 checkpoint with one cooperation strategy under one condition (clean, pose noise, latency).
 Several evaluations share a training run: late fusion uses the single-agent detector of ``none``.
 
+Warm start: with 24 runs in 8 hours of a 2-core CPU, a run from scratch gets about half an
+epoch (1,373 iterations of batch 2: the single-agent detector then scored AP@0.5 0.05 on the
+test split). So the single-agent detector of each backbone and the early-fusion detector (the
+distillation teacher) train first, PRETRAIN_FACTOR times as long as the others (``pre_*``
+runs); every run of the tables, these methods' own included, then starts from them: each
+weight of the same name and shape (student encoder, compressor, head; the teacher from the
+early-fusion run of its backbone), the rest (fusion modules, a head of another width) from its
+initialization, and trains the same number of iterations as every other.
+
 Tables (issue 9): Table 2 = every method x {Spare Pillar, PointPillar}; Table 3 = V2X-AHD with
 the distillation temperature T in TEMPERATURES; Table 4 = the ablation (baseline PointPillar +
 max fusion, + Spare Pillar, + AHD distillation, + MSA); robustness = every Table 2 method with
@@ -34,6 +43,7 @@ METHODS: dict[str, tuple[str, str, str]] = {
 BACKBONES = {"spare_pillar": "", "point_pillar": "_pointpillar"}
 TEMPERATURES = (1.0, 2.0, 5.0, 10.0, 15.0, 20.0)
 QUICK_TEMPERATURES = (1.0, 10.0)
+PRETRAIN_FACTOR = 3                 # a pre_* run trains this many times the iterations of a run
 # Robustness conditions: (name, pose sigma xy m, pose sigma yaw deg, latency frames of 100 ms)
 CONDITIONS = (("clean", 0.0, 0.0, 0), ("noise_0.2", 0.2, 0.2, 0), ("noise_0.4", 0.4, 0.4, 0),
               ("noise_0.6", 0.6, 0.6, 0), ("latency_100ms", 0.0, 0.0, 1),
@@ -84,6 +94,8 @@ class TrainRun:
     id: str                                   # folder name under OUT/runs
     config: str                               # path of the YAML
     overrides: dict[str, Any] = field(default_factory=dict)
+    pretrain: bool = False                    # trains first, PRETRAIN_FACTOR x the iterations
+    init_from: tuple[str, ...] = ()           # pre_* run ids whose last.pt warm-starts it
 
 
 @dataclass(frozen=True)
@@ -109,22 +121,43 @@ def _fusion_method(config: str) -> str:
     return load_config(config).fusion.method
 
 
+def _teacher_backbone(config: str) -> str:
+    from ..config import load_config
+
+    return load_config(config).teacher.backbone
+
+
 def build_plan(quick: bool = False, paper: bool = False) -> Plan:
     trains: dict[str, TrainRun] = {}
     evals: list[EvalRun] = []
+    backbones = {"spare_pillar": ""} if quick else BACKBONES
+
+    def overrides(path: str, extra: dict[str, Any] | None) -> dict[str, Any]:
+        over = dict(extra or {})
+        if quick:
+            return {**QUICK_SET, **QUICK_FUSION.get(_fusion_method(path), {}), **over}
+        if paper:
+            return {**paper_set(), **PAPER_FUSION.get(_fusion_method(path), {}), **over}
+        return over
+
+    def pre(stem: str) -> str:      # a warm-start source, added to the plan when first used
+        run_id = f"pre_{stem}"
+        if run_id not in trains:
+            path = str(CONFIG_DIR / f"{stem}.yaml")
+            trains[run_id] = TrainRun(run_id, path, overrides(path, None), pretrain=True)
+        return run_id
 
     def train(run_id: str, stem: str, extra: dict[str, Any] | None = None) -> str:
         if run_id not in trains:
             path = str(CONFIG_DIR / f"{stem}.yaml")
-            over = dict(extra or {})
-            if quick:
-                over = {**QUICK_SET, **QUICK_FUSION.get(_fusion_method(path), {}), **over}
-            elif paper:
-                over = {**paper_set(), **PAPER_FUSION.get(_fusion_method(path), {}), **over}
-            trains[run_id] = TrainRun(run_id, path, over)
+            suffix = "_pointpillar" if stem.endswith("_pointpillar") else ""
+            # the single-agent detector of the backbone, the early-fusion detector whose
+            # teacher has this run's teacher architecture (early*.yaml: teacher = backbone)
+            teacher = "_pointpillar" if _teacher_backbone(path) == "point_pillar" else ""
+            sources = (pre(f"none{suffix}"), pre(f"early{teacher}"))
+            trains[run_id] = TrainRun(run_id, path, overrides(path, extra), init_from=sources)
         return run_id
 
-    backbones = {"spare_pillar": ""} if quick else BACKBONES
     for bb, suffix in backbones.items():
         for method, (stem, strategy, _) in METHODS.items():
             tid = train(stem + suffix, stem + suffix)

@@ -113,6 +113,24 @@ def fig6(results: dict[str, Any], path: Path) -> Path:
     return path
 
 
+def _protocol(results: dict[str, Any]) -> list[str]:
+    """How the runs trained: the warm-start sources, then every run of the tables from them."""
+    pre = [t for t in results["trains"].values() if t["id"].startswith("pre_")]
+    if not pre:
+        return []
+    iters = results.get("iterations_per_run", "?")
+    return [f"Training: first the warm-start sources {', '.join(t['id'] for t in pre)} "
+            f"({pre[0]['iterations']} iterations each, from scratch): the single-agent detector "
+            "of each backbone and the early-fusion detector of each teacher architecture. Every "
+            f"run of the tables then trains {iters} iterations (batch 2) starting from them: "
+            "each weight of the same name and shape (student encoder, compressor, head; the "
+            "teacher from the early-fusion source), the rest (fusion modules, the head behind "
+            "a fusion that narrows the channels: V2VNet, V2X-ViT, MSA) from its initialization; "
+            "what each run took is in its `OUT/runs/<id>/warm_start.json`. The none and early "
+            "rows are their source trained on for the same iterations, so every row's encoder "
+            "has trained as long."]
+
+
 def write_report(results: dict[str, Any], md_path: Path, json_path: Path,
                  png_path: Path) -> None:
     quick = bool(results.get("quick"))
@@ -140,7 +158,8 @@ def write_report(results: dict[str, Any], md_path: Path, json_path: Path,
              "the ego's own car is not GT).", "",
              f"Data: `{results['data']['command']}` "
              f"({'reused' if results['data']['reused'] else 'generated'}, "
-             f"{results['data']['scenarios']}).", ""]
+             f"{results['data']['scenarios']}).", "",
+             *_protocol(results), ""]
     body = ["## Table 2: methods x backbones (test split)", "",
             "AP in both sort modes (per_frame = the OpenCOOD default; global = sorted by score). "
             "Test-time parameters count only what runs at inference (early fusion: the teacher "

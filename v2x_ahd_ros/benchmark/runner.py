@@ -12,6 +12,7 @@ offline path, the same code as ``v2x-ahd-eval``: every row's recorded command re
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import logging
@@ -28,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .plan import EvalRun, Plan, TrainRun
+from .plan import PRETRAIN_FACTOR, EvalRun, Plan, TrainRun
 
 log = logging.getLogger("v2x_ahd_benchmark")
 
@@ -198,6 +199,19 @@ def run_training(run: TrainRun, data: Path, out_root: Path, epochs: int,
                    time.process_time() - c0)
 
 
+def run_iters(run: TrainRun, max_iters: int | None) -> int | None:
+    """The iterations of ``run``: ``max_iters``, PRETRAIN_FACTOR times that for a ``pre_*``."""
+    return None if max_iters is None else max_iters * (PRETRAIN_FACTOR if run.pretrain else 1)
+
+
+def warm_started(run: TrainRun, trains: dict[str, dict[str, Any]]) -> TrainRun:
+    """``run`` with ``train.init_from`` set to the checkpoints of its (finished) sources."""
+    if not run.init_from:
+        return run
+    paths = [trains[src]["checkpoint"] for src in run.init_from]
+    return dataclasses.replace(run, overrides={**run.overrides, "train.init_from": paths})
+
+
 def run_trainings(runs: Sequence[TrainRun], data: Path, out_root: Path, epochs: int,
                   max_iters: int | None, device: str, jobs: int,
                   deadline: float | None = None, threads: int = 1
@@ -205,38 +219,57 @@ def run_trainings(runs: Sequence[TrainRun], data: Path, out_root: Path, epochs: 
     """Train ``runs``: ``jobs`` 1 one after the other in this process (``threads`` threads),
     more in ``jobs`` parallel ``v2x-ahd-train`` processes of one thread each.
 
-    Each process's log goes to ``OUT/runs/<id>/train.log``; its CPU seconds (wait4: the
-    process and its loader worker) and wall seconds go to run.json. A run that fails raises
-    once the others have ended; with a ``deadline`` (time.monotonic) every run gets the time
-    left as ``--time-budget`` and no run starts after it."""
+    A run starts once the runs it warm-starts from (``init_from``) have finished, the ready
+    ones in the order given; each trains ``run_iters`` iterations. Each process's log goes to
+    ``OUT/runs/<id>/train.log``; its CPU seconds (wait4: the process and its loader worker) and
+    wall seconds go to run.json. A run that fails raises once the others have ended; with a
+    ``deadline`` (time.monotonic) every run gets the time left as ``--time-budget`` and no run
+    starts after it; a run stopped short of its iterations before the deadline (a signal)
+    starts no other."""
     results: dict[str, dict[str, Any]] = {}
-    todo: deque[TrainRun] = deque()
+    todo: list[TrainRun] = []
     for run in runs:
         info = _done_info(out_root / "runs" / run.id)
         if info is None:
             todo.append(run)
         else:
             results[run.id] = info
+
+    def ready(run: TrainRun) -> bool:
+        return all(src in results and results[src].get("finished", True)
+                   for src in run.init_from)
+
+    def late(margin: float = 0.0) -> bool:
+        return deadline is not None and time.monotonic() >= deadline - margin
+
     if jobs <= 1:
         for run in todo:
-            if deadline is not None and time.monotonic() >= deadline:
+            if late():
                 break
+            if not ready(run):
+                continue
             log.info("train %s", run.id)
             left = None if deadline is None else (deadline - time.monotonic()) / 60.0
-            results[run.id] = run_training(run, data, out_root, epochs, max_iters, threads,
-                                           device, left)
-        return {r.id: results[r.id] for r in runs if r.id in results}     # the plan's order
+            results[run.id] = run_training(warm_started(run, results), data, out_root, epochs,
+                                           run_iters(run, max_iters), threads, device, left)
+            if not results[run.id].get("finished", True) and not late(60.0):
+                break                                   # stopped by a signal
+        return {r.id: results[r.id] for r in runs if r.id in results}     # the given order
     active: dict[int, tuple[TrainRun, list[str], float, Any]] = {}
     failed: list[str] = []
+    stopped = False     # a run ended short of its iterations before the deadline: a signal
     try:
         while todo or active:
-            while todo and len(active) < jobs and not (
-                    deadline is not None and time.monotonic() >= deadline - 30):
-                run = todo.popleft()
+            while len(active) < jobs and not stopped and not late(30.0):
+                run = next((r for r in todo if ready(r)), None)
+                if run is None:
+                    break
+                todo.remove(run)
                 out = out_root / "runs" / run.id
                 out.mkdir(parents=True, exist_ok=True)
                 left = None if deadline is None else (deadline - time.monotonic()) / 60.0
-                argv = train_argv(run, data, out, epochs, max_iters, 1, device, left)
+                argv = train_argv(warm_started(run, results), data, out, epochs,
+                                  run_iters(run, max_iters), 1, device, left)
                 logf = (out / "train.log").open("a")
                 proc = subprocess.Popen([sys.executable, "-m", "v2x_ahd_ros.train.cli", *argv],
                                         stdout=logf, stderr=subprocess.STDOUT,
@@ -245,7 +278,7 @@ def run_trainings(runs: Sequence[TrainRun], data: Path, out_root: Path, epochs: 
                 log.info("train %s (pid %d)", run.id, proc.pid)
                 active[proc.pid] = (run, argv, time.perf_counter(), proc)
             if not active:
-                break                                   # the deadline came first
+                break             # the deadline came first, or what is left cannot start
             ended = []
             for pid in active:            # our children only (wait4: their own rusage)
                 got, status, ru = os.wait4(pid, os.WNOHANG)
@@ -261,8 +294,13 @@ def run_trainings(runs: Sequence[TrainRun], data: Path, out_root: Path, epochs: 
                     failed.append(f"{run.id} (rc {proc.returncode}, log "
                                   f"{out_root / 'runs' / run.id / 'train.log'})")
                     continue
-                results[run.id] = _finish(run, out_root / "runs" / run.id, argv, max_iters,
-                                          time.perf_counter() - t0, ru.ru_utime + ru.ru_stime)
+                results[run.id] = _finish(run, out_root / "runs" / run.id, argv,
+                                          run_iters(run, max_iters), time.perf_counter() - t0,
+                                          ru.ru_utime + ru.ru_stime)
+                if not results[run.id]["finished"] and not stopped and not late(60.0):
+                    stopped = True      # (SIGINT/SIGTERM to the runs): start no other run
+                    log.warning("%s stopped before its iterations: no further run starts",
+                                run.id)
     finally:
         for _, _, _, proc in active.values():          # interrupted: the children save last.pt
             proc.terminate()
@@ -270,7 +308,7 @@ def run_trainings(runs: Sequence[TrainRun], data: Path, out_root: Path, epochs: 
             proc.wait()
     if failed:
         raise RuntimeError("training run(s) failed: " + "; ".join(failed))
-    return {r.id: results[r.id] for r in runs if r.id in results}         # the plan's order
+    return {r.id: results[r.id] for r in runs if r.id in results}         # the given order
 
 
 # -- evaluation ----------------------------------------------------------------------------
@@ -519,14 +557,17 @@ def run_plan(plan: Plan, data: Path, out: Path, *, epochs: int,
              max_iters: int | None, threads: int, device: str, max_frames: int | None,
              latency_samples: int, frame_stride: int = 1, protocol: str = "v2",
              jobs: int = 1, deadline: float | None = None) -> dict[str, Any]:
-    """Every training run, then every evaluation, then the side-by-side latency.
+    """The warm-start sources (``pre_*``, PRETRAIN_FACTOR x ``max_iters``), every other
+    training run from them, then every evaluation, then the side-by-side latency.
 
     ``jobs`` 1 runs everything in this process (``threads`` threads); more runs that many
     one-thread training processes, then that many one-thread evaluation processes. With a
     ``deadline`` (time.monotonic) nothing starts after it and the result has
     ``complete: False``: the same call later resumes (unfinished runs from their last.pt)."""
-    trains = run_trainings(list(plan.trains.values()), data, out, epochs, max_iters, device,
-                           jobs, deadline, threads)
+    # The warm-start sources first (they take longest and the others wait for them).
+    order = sorted(plan.trains.values(), key=lambda r: not r.pretrain)
+    trains = run_trainings(order, data, out, epochs, max_iters, device, jobs, deadline, threads)
+    trains = {t: trains[t] for t in plan.trains if t in trains}           # the plan's order
     finished = {t for t, i in trains.items() if i.get("finished", True)}
     progress = {"trains_done": len(finished), "trains": len(plan.trains)}
     if len(finished) < len(plan.trains):

@@ -98,6 +98,42 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"
     return model, cfg, info
 
 
+def warm_start(model: nn.Module, paths: Iterable[str | Path]) -> dict[str, Any]:
+    """Copy into ``model`` every weight whose name and shape a source checkpoint has (the first
+    source in ``paths`` that has it wins); the rest keeps its initialization.
+
+    Returns ``{"loaded": {module: n tensors}, "kept": {module: n}, "sources": {path: n taken}}``
+    with ``module`` the first two name parts (e.g. ``student.backbone``), so that a log says
+    exactly what started trained. A source with no weight of this model's names and shapes at
+    all is an error (a checkpoint of another architecture), as is one that is not a checkpoint;
+    a source whose weights earlier sources already gave takes 0."""
+    inner = model.module if hasattr(model, "module") else model
+    own = inner.state_dict()
+    todo = dict(own)
+    taken: dict[str, torch.Tensor] = {}
+    sources: dict[str, int] = {}
+    for path in paths:
+        sd = read_checkpoint(path)["state_dict"]
+        fits = {k for k, v in own.items() if k in sd and tuple(sd[k].shape) == tuple(v.shape)}
+        if not fits:
+            raise ValueError(f"train.init_from {path}: no weight of this model's names and "
+                             f"shapes in it (another architecture?)")
+        got = {k: sd[k] for k in fits if k in todo}
+        sources[str(path)] = len(got)
+        taken.update(got)
+        todo = {k: v for k, v in todo.items() if k not in got}
+    inner.load_state_dict({**own, **{k: v.to(own[k].dtype) for k, v in taken.items()}})
+
+    def by_module(keys: Iterable[str]) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for k in keys:
+            m = ".".join(k.split(".")[:2])
+            out[m] = out.get(m, 0) + 1
+        return out
+
+    return {"loaded": by_module(taken), "kept": by_module(todo), "sources": sources}
+
+
 def strip_checkpoint(src: str | Path, dst: str | Path, keep_teacher: bool = True) -> int:
     """Copy a training checkpoint without optimizer state (and optionally without the teacher);
     returns the size in bytes. Used to make the committed checkpoint."""

@@ -75,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
                           max_iters=args.max_iters, device=args.device, resume=resume,
                           progress=not args.no_progress,
                           time_budget_s=budget)
-    except (ConfigError, FileNotFoundError) as exc:   # e.g. unknown fusion method, no bags
+    except (ConfigError, FileNotFoundError, ValueError) as exc:
+        # e.g. unknown fusion method, no bags, a warm-start checkpoint of another architecture
         print(f"v2x-ahd-train: {exc}", file=sys.stderr)
         return 2
     def stop(signum: int, _frame: object) -> None:

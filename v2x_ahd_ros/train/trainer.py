@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import logging
 import math
 import os
@@ -40,6 +41,7 @@ from ..model.checkpoint import (
     load_checkpoint,
     read_checkpoint,
     save_checkpoint,
+    warm_start,
 )
 from ..model.detector import V2XAHD
 from ..model.inference import detect_batch
@@ -306,6 +308,11 @@ class Trainer:
                                  drop_last=False)
 
         model = V2XAHD(self.cfg).to(self.device)
+        self.warm_start: dict[str, Any] | None = None
+        if tc.init_from and not resume:       # a resumed run has its own weights
+            self.warm_start = warm_start(model, tc.init_from)
+            log.info("warm start from %s: loaded %s; initialized %s", list(tc.init_from),
+                     self.warm_start["loaded"], self.warm_start["kept"] or "nothing")
         if tc.teacher_mode == "frozen":
             self._load_teacher(model, tc.teacher_checkpoint)
         self.model: torch.nn.Module = model
@@ -334,6 +341,9 @@ class Trainer:
             from torch.utils.tensorboard import SummaryWriter
 
             self.writer = SummaryWriter(str(self.out / "tb"))
+            if self.warm_start is not None:    # what started trained, kept across resumes
+                (self.out / "warm_start.json").write_text(json.dumps(
+                    {"init_from": list(tc.init_from), **self.warm_start}, indent=1))
 
     # -- teacher / resume ---------------------------------------------------------------
     def _load_teacher(self, model: V2XAHD, path: str) -> None:
