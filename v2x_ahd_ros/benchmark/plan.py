@@ -5,7 +5,7 @@ checkpoint with one cooperation strategy under one condition (clean, pose noise,
 Several evaluations share a training run: late fusion uses the single-agent detector of ``none``.
 
 Warm start: with 24 runs in 8 hours of a 2-core CPU, a run from scratch gets about half an
-epoch (1,373 iterations of batch 2: the single-agent detector then scored AP@0.5 0.05 on the
+epoch (1,373 iterations of batch 2: the single-agent detector then scored AP@0.5 0.055 on the
 test split). So the single-agent detector of each backbone and the early-fusion detector (the
 distillation teacher) train first, PRETRAIN_FACTOR times as long as the others (``pre_*``
 runs); every run of the tables, these methods' own included, then starts from them: each
@@ -43,7 +43,7 @@ METHODS: dict[str, tuple[str, str, str]] = {
 BACKBONES = {"spare_pillar": "", "point_pillar": "_pointpillar"}
 TEMPERATURES = (1.0, 2.0, 5.0, 10.0, 15.0, 20.0)
 QUICK_TEMPERATURES = (1.0, 10.0)
-PRETRAIN_FACTOR = 3                 # a pre_* run trains this many times the iterations of a run
+PRETRAIN_FACTOR = 6   # a pre_* run trains this many times the iterations of a run (docs/methods.md)
 # Robustness conditions: (name, pose sigma xy m, pose sigma yaw deg, latency frames of 100 ms)
 CONDITIONS = (("clean", 0.0, 0.0, 0), ("noise_0.2", 0.2, 0.2, 0), ("noise_0.4", 0.4, 0.4, 0),
               ("noise_0.6", 0.6, 0.6, 0), ("latency_100ms", 0.0, 0.0, 1),
