@@ -192,7 +192,10 @@ def test_every_table_run_starts_from_the_warm_start_sources_of_its_backbone():
             continue
         pp = "_pointpillar" if tid.endswith("_pointpillar") else ""
         teacher = "pre_early_pointpillar" if tid == "early_pointpillar" else "pre_early"
-        assert run.init_from == (f"pre_none{pp}", teacher), tid
+        # only the runs that build a teacher (early fusion, distillation) take one from it
+        with_teacher = tid.split("_")[0] in ("early", "disconet", "v2xahd", "ablation")
+        assert run.init_from == ((f"pre_none{pp}", teacher) if with_teacher
+                                 else (f"pre_none{pp}",)), tid
 
 
 def _quick_runs(*ids: str) -> list:

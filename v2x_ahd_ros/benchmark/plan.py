@@ -121,10 +121,12 @@ def _fusion_method(config: str) -> str:
     return load_config(config).fusion.method
 
 
-def _teacher_backbone(config: str) -> str:
+def _teacher_of(config: str, extra: dict[str, Any] | None) -> str | None:
+    """The teacher backbone of a run, None when it builds no teacher (teacher_mode off)."""
     from ..config import load_config
 
-    return load_config(config).teacher.backbone
+    cfg = load_config(config, extra)
+    return None if cfg.train.teacher_mode == "off" else cfg.teacher.backbone
 
 
 def build_plan(quick: bool = False, paper: bool = False) -> Plan:
@@ -151,10 +153,13 @@ def build_plan(quick: bool = False, paper: bool = False) -> Plan:
         if run_id not in trains:
             path = str(CONFIG_DIR / f"{stem}.yaml")
             suffix = "_pointpillar" if stem.endswith("_pointpillar") else ""
-            # the single-agent detector of the backbone, the early-fusion detector whose
-            # teacher has this run's teacher architecture (early*.yaml: teacher = backbone)
-            teacher = "_pointpillar" if _teacher_backbone(path) == "point_pillar" else ""
-            sources = (pre(f"none{suffix}"), pre(f"early{teacher}"))
+            # the single-agent detector of the backbone and, for a run with a teacher, the
+            # early-fusion detector of its teacher architecture (early*.yaml: teacher =
+            # backbone); a run without one does not wait for that source
+            sources = (pre(f"none{suffix}"),)
+            teacher = _teacher_of(path, extra)
+            if teacher is not None:
+                sources += (pre("early_pointpillar" if teacher == "point_pillar" else "early"),)
             trains[run_id] = TrainRun(run_id, path, overrides(path, extra), init_from=sources)
         return run_id
 
