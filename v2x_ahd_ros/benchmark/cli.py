@@ -251,9 +251,9 @@ def main(argv: list[str] | None = None) -> int:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     paper = args.paper or (device == "cuda" and not args.quick)
     plan = build_plan(quick=args.quick, paper=paper)
-    # --max-iters ends every run; the epoch count only has to be large enough (quick: its 2
-    # iterations are one epoch of the tiny split, a warm-start source's PRETRAIN_FACTOR x 2
-    # that many epochs).
+    # --max-iters ends every run; the epoch count only has to be large enough (quick: a run's
+    # 2 iterations are one epoch of the tiny split, so a warm-start source needs
+    # PRETRAIN_FACTOR epochs).
     epochs = PRETRAIN_FACTOR if args.quick else 1000
     results = run_plan(plan, data, args.out, epochs=epochs, max_iters=iters,
                        threads=args.threads, device=device, max_frames=max_frames,

@@ -9,9 +9,9 @@ epoch (1,373 iterations of batch 2: the single-agent detector then scored AP@0.5
 test split). So the single-agent detector of each backbone and the early-fusion detector (the
 distillation teacher) train first, PRETRAIN_FACTOR times as long as the others (``pre_*``
 runs); every run of the tables, these methods' own included, then starts from them: each
-weight of the same name and shape (student encoder, compressor, head; the teacher from the
-early-fusion run of its backbone), the rest (fusion modules, a head of another width) from its
-initialization, and trains the same number of iterations as every other.
+weight of the same name and shape (student encoder, compressor, head; a teacher from the
+early-fusion source of its architecture), the rest (fusion modules, a head of another width)
+from its initialization, and trains the same number of iterations as every other.
 
 Tables (issue 9): Table 2 = every method x {Spare Pillar, PointPillar}; Table 3 = V2X-AHD with
 the distillation temperature T in TEMPERATURES; Table 4 = the ablation (baseline PointPillar +
