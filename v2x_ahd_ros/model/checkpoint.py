@@ -14,6 +14,7 @@ lowest/highest over batches). The fusion side refuses maps far outside them
 from __future__ import annotations
 
 import hashlib
+from collections import Counter
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -109,7 +110,7 @@ def warm_start(model: nn.Module, paths: Iterable[str | Path]) -> dict[str, Any]:
     a source whose weights earlier sources already gave takes 0."""
     inner = model.module if hasattr(model, "module") else model
     own = inner.state_dict()
-    todo = dict(own)
+    todo = set(own)                 # names no source has given yet
     taken: dict[str, torch.Tensor] = {}
     sources: dict[str, int] = {}
     for path in paths:
@@ -118,18 +119,14 @@ def warm_start(model: nn.Module, paths: Iterable[str | Path]) -> dict[str, Any]:
         if not fits:
             raise ValueError(f"train.init_from {path}: no weight of this model's names and "
                              f"shapes in it (another architecture?)")
-        got = {k: sd[k] for k in fits if k in todo}
+        got = fits & todo
         sources[str(path)] = len(got)
-        taken.update(got)
-        todo = {k: v for k, v in todo.items() if k not in got}
-    inner.load_state_dict({**own, **{k: v.to(own[k].dtype) for k, v in taken.items()}})
+        taken.update({k: sd[k].to(own[k].dtype) for k in got})
+        todo -= got
+    inner.load_state_dict({**own, **taken})
 
     def by_module(keys: Iterable[str]) -> dict[str, int]:
-        out: dict[str, int] = {}
-        for k in keys:
-            m = ".".join(k.split(".")[:2])
-            out[m] = out.get(m, 0) + 1
-        return out
+        return dict(Counter(".".join(k.split(".")[:2]) for k in keys))
 
     return {"loaded": by_module(taken), "kept": by_module(todo), "sources": sources}
 
