@@ -102,3 +102,14 @@ def test_dotted_overrides():
     assert cfg.train.epochs == 3 and cfg.fusion.method == "max"
     assert dataclasses.replace(cfg, name="x").name == "x"
     assert isinstance(cfg, Config)
+
+
+def test_exponent_without_a_dot_is_a_number(tmp_path):
+    # YAML 1.1 (PyYAML) reads 3e-4 as the string "3e-4"; a user writing it means the number.
+    path = tmp_path / "lr.yaml"
+    path.write_text(f"base: {ROOT / 'config/compact.yaml'}\ntrain:\n  lr: 3e-4\n")
+    assert load_config(path).train.lr == pytest.approx(3e-4)
+    cfg = load_config(ROOT / "config/compact.yaml", {"train.lr": "1E-3", "loss.dir_weight": "2e0"})
+    assert cfg.train.lr == pytest.approx(1e-3) and cfg.loss.dir_weight == 2.0
+    with pytest.raises(ConfigError, match="train.lr"):
+        load_config(ROOT / "config/compact.yaml", {"train.lr": "3e-4x"})
