@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import array
 import sys
-import time
 from typing import Any
 
 import numpy as np
@@ -71,7 +70,7 @@ from v2x_ahd_ros.nodes import (
 )
 from v2x_ahd_ros.runtime.cloud_intake import CloudRejected, parse_cloud, subsample_raw
 from v2x_ahd_ros.runtime.diagnostics import Diagnostics
-from v2x_ahd_ros.runtime.encoder_core import EncoderCore, EncoderOutput, EncoderParams
+from v2x_ahd_ros.runtime.encoder_core import NS, EncoderCore, EncoderOutput, EncoderParams
 from v2x_ahd_ros.runtime.params import EncoderNodeParams, footprint_of
 from v2x_ahd_ros.runtime.worker import CoreWorker
 from v2x_ahd_ros.security.plausibility import PlausibilityError, check_pose
@@ -110,7 +109,8 @@ class EncoderNode(ManagedNode):
         self.pub_own: Any = None         # selective methods: the whole map for our own ego
         self.tf: TfBuffer | None = None
         self._tf_listener: Any = None
-        self._tf_waiting: dict[int, tuple[float, str, str]] = {}   # stamp -> (since, why, text)
+        # stamp -> (arrived: node clock ns, the core's own arrival stamp for the cloud, why, text)
+        self._tf_waiting: dict[int, tuple[int, str, str]] = {}
         watch_params(self, self.schema, self.values, self._apply)
 
     def _apply(self, name: str, value: Any) -> None:
@@ -249,7 +249,7 @@ class EncoderNode(ManagedNode):
         t, stamp, frame = now_ns(self), cloud.stamp_ns, cloud.frame_id
         if self.tf is not None:
             # The pose first (exact stamp; queued before the cloud), so the core matches at once.
-            self._tf_pose(stamp, new_cloud=True)
+            self._tf_pose(stamp, arrived_ns=t)
         self.worker.submit(lambda: self._publish(self.core.on_cloud(
             pts, stamp, t, frame, stats.nonfinite_dropped)), cloud=True, what=where)
 
@@ -272,9 +272,11 @@ class EncoderNode(ManagedNode):
         self.diag.log("dds_lost", f"dropped (dds_lost): {n} cloud(s) on {self._points_topic} "
                                   f"lost in the middleware")
 
-    def _tf_pose(self, stamp: int, new_cloud: bool = False) -> bool:
+    def _tf_pose(self, stamp: int, arrived_ns: int | None = None) -> bool:
         """Look the chain up at ``stamp``; on success hand the pose to the core (True). On
-        failure a new cloud is put on the waiting list, with the reason kept for the log."""
+        failure a new cloud (``arrived_ns`` given: the node-clock arrival the core also gets) is
+        put on the waiting list, with the reason kept for the log."""
+        new_cloud = arrived_ns is not None
         try:
             T = self.tf.lookup(self.params.world_frame_id, self.params.frame_id, stamp)
         except TfError as exc:
@@ -282,7 +284,7 @@ class EncoderNode(ManagedNode):
                 while len(self._tf_waiting) >= MAX_TF_WAITING:
                     del self._tf_waiting[min(self._tf_waiting)]
             if new_cloud or stamp in self._tf_waiting:
-                since = self._tf_waiting.get(stamp, (time.monotonic(),))[0]
+                since = self._tf_waiting.get(stamp, (arrived_ns,))[0]
                 self._tf_waiting[stamp] = (since, exc.reason, str(exc))
             return False
         self._tf_waiting.pop(stamp, None)
@@ -337,14 +339,16 @@ class EncoderNode(ManagedNode):
         if not self.active:
             return
         wait = self.params.pose_wait_s
-        now = time.monotonic()
+        # One clock reading and the core's own test, so the reason is logged in the same poll
+        # as (and before) the core's missing_pose drop, never a poll later.
+        now = now_ns(self)
         for stamp, (since, reason, text) in list(self._tf_waiting.items()):
-            if now - since > wait:
+            if now - since > wait * NS:
                 # The core drops the cloud as missing_pose; say why tf could not give it.
                 self._tf_waiting.pop(stamp, None)     # (the executor thread may too)
                 self.diag.note(reason or "tf_lookup", f"{self.params.agent_id}: no transform "
                                f"for the cloud at {stamp} ns after {wait:.2f} s: {text}")
-        self._publish(self.core.poll(now_ns(self)))
+        self._publish(self.core.poll(now))
 
     @guarded
     def _on_diag(self) -> None:
