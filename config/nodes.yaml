@@ -173,8 +173,15 @@
     clock_jump_s: 1.0
     # per agent topic, reliable keep last N (losses: dds_lost) [1..10000]
     qos_depth: 30
-    # timer that fires frames whose window has passed [0.001..3600]
+    # s; frames are fused oldest first once the worker has taken every waiting message; a due
+    # frame this much older than the newest due one is dropped (behind): a node slower than its
+    # input fuses recent sweeps, not a backlog [0..3600; changeable at run time]
+    max_lag_s: 1.0
+    # worker poll that fires frames whose window has passed [0.001..3600]
     poll_period_s: 0.01
+    # s; the worker returns freed heap memory to the OS this often (glibc malloc_trim; 0: never)
+    # [0..3600]
+    malloc_trim_period_s: 10.0
     # /diagnostics period [0.001..3600]
     diagnostics_period_s: 1.0
     # warning throttle: one warning per drop reason per period [0..3600]

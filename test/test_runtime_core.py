@@ -437,6 +437,36 @@ def test_lagging_ego_still_fuses_an_agent_that_ran_ahead(runner, scene, feats):
     assert not diag.drops, dict(diag.drops)
 
 
+def test_deferred_frames_fuse_oldest_first_and_drop_what_lags(runner, scene, feats):
+    """deferred (the node): due frames wait for flush(), which fuses them one at a time, oldest
+    first; a node that fell behind (8 ego sweeps and their partner features taken at once)
+    drops, as ``behind``, the frames more than max_lag_s older than the newest due one, and a
+    due frame keeps its place in the ordering rules."""
+    diag, msgs = _diag()
+    fus = FusionCore(FusionParams(ego_id="cav_0", agents=("cav_0", "cav_1"), wait_s=0.05,
+                                  max_age_s=0.15, deferred=True, max_lag_s=0.25), runner, diag)
+    now = T0 + 800 * MS
+    for k in range(8):
+        stamp = T0 + k * 100 * MS
+        assert fus.on_feature(_fields_at(feats, "cav_1", stamp), now, "cav_1") == []
+        assert fus.on_feature(_fields_at(feats, "cav_0", stamp), now, "cav_0") == []
+    assert fus.due_count == 8
+    fused = []
+    while out := fus.flush():
+        fused += [(o.stamp_ns - T0) // MS for o in out]
+        assert out[0].agents == ["cav_0", "cav_1"]
+    assert fused == [500, 600, 700], fused          # 700 - 250 ms: 500 is the oldest kept
+    assert diag.drops["behind"] == 5, dict(diag.drops)
+    assert any(str(T0) in m and "max_lag 0.25 s" in m for m in msgs)
+    # A due frame that waits for flush() counts for ordering: its stamp again is refused.
+    fus.on_feature(_fields_at(feats, "cav_0", T0 + 800 * MS), now, "cav_0")
+    assert fus.poll(now + 60 * MS) == [] and fus.due_count == 1   # due (window passed)
+    fus.on_feature(_fields_at(feats, "cav_0", T0 + 800 * MS), now, "cav_0")
+    assert diag.drops["duplicate_agent"] == 1
+    (o,) = fus.flush()
+    assert o.stamp_ns == T0 + 800 * MS and o.agents == ["cav_0"]
+
+
 def test_clouds_waiting_for_a_pose_are_capped(scene):
     frame, _ = scene
     diag, msgs = _diag()

@@ -17,6 +17,13 @@ and an undecodable message is a counted drop, not a crash. Outputs: ``/<ego>/det
 (Detection3DArray, ego sensor frame, the ego sweep's stamp, class ``vehicle``),
 ``/<ego>/markers`` (MarkerArray), ``~/latency_ms`` (sweep stamp -> publish, node clock),
 ``~/agents_fused`` (UInt32), ``~/bytes_received`` (UInt64), ``/diagnostics``.
+The callbacks only take and decode messages; the core calls (gate, fusion, head) run on one
+worker thread (``runtime/worker.py``), so the subscriptions are served while a frame is fused.
+Due frames are fused, oldest first, once the worker has taken every waiting message
+(``FusionCore.flush``); a due frame more than ``max_lag_s`` older than the newest due one is
+dropped (``behind``). A node slower than its input thus fuses recent sweeps and counts the
+others, instead of losing messages in the middleware's history or fusing an ever older
+backlog.
 The logic is in :class:`v2x_ahd_ros.runtime.fusion_core.FusionCore`; nothing is believed before
 it passed the core's trust gate (``security/gate.py``: signatures against ``trust_file``,
 replay windows, pose plausibility, value envelopes; late/early payloads need the signed
@@ -58,6 +65,7 @@ from v2x_ahd_ros.runtime.fusion_core import FusionCore, FusionOutput, FusionPara
 from v2x_ahd_ros.runtime.markers import build_marker_array, marker_dicts
 from v2x_ahd_ros.runtime.params import FusionNodeParams, footprint_of
 from v2x_ahd_ros.runtime.params import schema as param_schema
+from v2x_ahd_ros.runtime.worker import CoreWorker
 from v2x_ahd_ros.strategy import get_strategy
 
 _NAME = re.compile(r"^/([A-Za-z][A-Za-z0-9_]*)/([a-z_]+)$")
@@ -80,10 +88,12 @@ class FusionNode(ManagedNode):
             ego_id=v.ego_id, mode=v.mode, agents=tuple(a for a in v.agents if a),
             wait_s=v.wait_s, max_age_s=v.max_age_s, comm_range=v.comm_range,
             max_agents=v.max_agents, future_tolerance_s=v.future_tolerance_s,
-            ego_sensor_height=v.ego_sensor_height, clock_jump_s=v.clock_jump_s)
+            ego_sensor_height=v.ego_sensor_height, clock_jump_s=v.clock_jump_s,
+            deferred=True, max_lag_s=v.max_lag_s)
         self.diag = Diagnostics(f"fusion {v.ego_id}", self.get_logger().warning,
                                 v.warn_period_s)
         self.core: FusionCore | None = None
+        self.worker: CoreWorker | None = None
         self.gate: Any = None             # security.gate.TrustGate, built at configure
         from vision_msgs.msg import Detection3D, Detection3DArray, ObjectHypothesisWithPose
 
@@ -144,7 +154,10 @@ class FusionNode(ManagedNode):
         # Discovery runs always: with an agents list, topics of other agents are subscribed too
         # so that their messages show up as unknown_agent drops instead of passing unnoticed.
         self.timer(v.discovery_period_s, self._discover)
-        self.timer(v.poll_period_s, self._on_poll)
+        # Every core call runs on this thread, in arrival order; it also polls the core.
+        self.worker = CoreWorker(self._on_poll, self.diag.drop, poll_period_s=v.poll_period_s,
+                                 idle=self._on_idle, trim_period_s=v.malloc_trim_period_s,
+                                 name=f"{ego} fusion")
         self.timer(v.diagnostics_period_s, self._on_diag)
         self.get_logger().info(
             f"fusion for ego '{ego}' ready: mode {v.mode}, agents "
@@ -153,6 +166,9 @@ class FusionNode(ManagedNode):
         return f"mode {v.mode}, model {runner.model_id}, device {runner.device}"
 
     def release(self) -> None:
+        if self.worker is not None:     # first: no core call may run once the core is gone
+            self.worker.stop()
+            self.worker = None
         super().release()
         self.core = None              # the model goes with it
         self.gate = None
@@ -243,8 +259,9 @@ class FusionNode(ManagedNode):
         msg = self._decode(raw, self._feature_class(), agent, "feature")
         if msg is None:
             return
-        self._publish(self.core.on_feature_msg(msg, now_ns(self), topic_agent=agent,
-                                               nbytes=len(raw)))
+        t, n = now_ns(self), len(raw)
+        self._submit(agent, lambda: self.core.on_feature_msg(msg, t, topic_agent=agent,
+                                                             nbytes=n), "feature")
 
     @guarded
     def _on_attestation(self, agent: str, raw: bytes) -> None:
@@ -252,7 +269,9 @@ class FusionNode(ManagedNode):
             return
         msg = self._decode(raw, self._feature_class(), agent, "attestation")
         if msg is not None:
-            self._publish(self.core.on_attestation(msg, now_ns(self), topic_agent=agent))
+            t = now_ns(self)
+            self._submit(None, lambda: self.core.on_attestation(msg, t, topic_agent=agent),
+                         f"attestation of '{agent}'")
 
     @guarded
     def _on_dets(self, agent: str, raw: bytes) -> None:
@@ -263,10 +282,10 @@ class FusionNode(ManagedNode):
         msg = self._decode(raw, self._det_classes[0], agent, "detections")
         if msg is None:
             return
-        ds = detections_to_boxes(msg)
-        self._publish(self.core.on_detections(agent, stamp_ns(msg.header.stamp), ds.boxes,
-                                              ds.scores, len(raw), now_ns(self),
-                                              msg.header.frame_id))
+        ds, t, n = detections_to_boxes(msg), now_ns(self), len(raw)
+        self._submit(agent, lambda: self.core.on_detections(
+            agent, stamp_ns(msg.header.stamp), ds.boxes, ds.scores, n, t, msg.header.frame_id),
+            "detections")
 
     @guarded
     def _on_points(self, agent: str, raw: bytes) -> None:
@@ -287,8 +306,9 @@ class FusionNode(ManagedNode):
             self.diag.note("nonfinite_intensity", f"agent '{agent}': shared cloud at {stamp} ns: "
                                                   f"{stats.nonfinite_intensity} NaN/Inf "
                                                   "intensities set to 0")
-        self._publish(self.core.on_points(agent, stamp, pts, len(raw), now_ns(self),
-                                          msg.header.frame_id))
+        t, n = now_ns(self), len(raw)
+        self._submit(agent, lambda: self.core.on_points(agent, stamp, pts, n, t,
+                                                        msg.header.frame_id), "shared cloud")
 
     @guarded
     def _on_pose(self, agent: str, raw: bytes) -> None:
@@ -303,8 +323,14 @@ class FusionNode(ManagedNode):
             self.diag.drop("bad_pose", f"agent '{agent}': shared pose at "
                                        f"{stamp_ns(msg.header.stamp)} ns: {exc}")
             return
-        self._publish(self.core.on_shared_pose(agent, stamp_ns(msg.header.stamp), T,
-                                               now_ns(self)))
+        t = now_ns(self)
+        self._submit(None, lambda: self.core.on_shared_pose(agent, stamp_ns(msg.header.stamp),
+                                                            T, t), f"shared pose of '{agent}'")
+
+    def _submit(self, agent: str | None, call: Any, what: str) -> None:
+        """Queue a core call (and the publishing of what it returns) on the worker."""
+        where = f"{what} of '{agent}'" if agent is not None else what
+        self.worker.submit(lambda: self._publish(call()), what=where)
 
     @guarded
     def _on_poll(self) -> None:
@@ -312,9 +338,21 @@ class FusionNode(ManagedNode):
             self._publish(self.core.poll(now_ns(self)))
 
     @guarded
+    def _on_idle(self) -> None:
+        # The worker's queue is empty: fuse the due frames oldest first (FusionCore.flush),
+        # and go back to the queue as soon as a message waits there.
+        while self.active and not self.worker.queued:
+            out = self.core.flush()
+            if not out:
+                return
+            self._publish(out)
+
+    @guarded
     def _on_diag(self) -> None:
         self.pub_diag.publish(diagnostic_array(self, self.diag, f"{self.params.ego_id}/fusion",
-                                               {"mode": self.params.mode}))
+                                               {"mode": self.params.mode,
+                                                "count/queued": str(self.worker.queued),
+                                                "count/due": str(self.core.due_count)}))
 
     # -- outputs -------------------------------------------------------------------------------
     def _publish(self, outputs: list[FusionOutput]) -> None:

@@ -71,6 +71,13 @@ class FusionParams:
     # needed next, and a restarted agent was fused again only 4-6 frames after its return.
     buffer_per_agent: int = 32
     clock_jump_s: float = 1.0           # an ego stamp this far back is a clock jump: reset (<0 off)
+    # False: a frame is fused as soon as it is due (offline use, tests). True (the node, whose
+    # worker thread calls flush() whenever its input queue is empty): due frames wait for
+    # flush(), which fuses them one at a time, oldest first, and drops those more than
+    # max_lag_s older than the newest due one (`behind`): a node that falls behind its input
+    # for longer than that fuses recent sweeps, not a growing backlog.
+    deferred: bool = False
+    max_lag_s: float = 1.0
 
     def __post_init__(self) -> None:
         get_strategy(self.mode)          # an unknown mode fails here, listing the valid ones
@@ -186,6 +193,7 @@ class FusionCore:
                              "grid)")
         self._buf: dict[str, dict[int, Contribution]] = {}
         self._frames: list[_Frame] = []
+        self._ready: list[_Frame] = []              # due, waiting for flush() (deferred)
         self._last_ego_stamp: int | None = None
         self._order_ref: int | None = None          # newest ego stamp not ahead of the clock
         self._used: dict[str, deque[int]] = {}      # stamps already fused, per agent
@@ -322,8 +330,31 @@ class FusionCore:
         """Fire frames whose wait window has passed (call from a timer)."""
         out = self._paired(self.pairer.poll(now_ns), now_ns)
         while self._frames and self._frames[0].deadline_ns <= now_ns:
-            out.append(self._fire(self._frames.pop(0)))
+            out += self._emit(self._frames.pop(0))
         return out
+
+    def flush(self) -> list[FusionOutput]:
+        """(``deferred``) Fuse the oldest due frame; first drop, as ``behind``, the due frames
+        more than ``max_lag_s`` older than the newest due one. Call until it returns []."""
+        if not self._ready:
+            return []
+        newest = max(fr.ego.stamp_ns for fr in self._ready)
+        lag = int(self.p.max_lag_s * NS)
+        keep = []
+        for fr in self._ready:
+            if newest - fr.ego.stamp_ns > lag:
+                self.diag.drop("behind", f"ego sweep at stamp {fr.ego.stamp_ns} ns not fused: "
+                                         f"{(newest - fr.ego.stamp_ns) / 1e6:.0f} ms older than "
+                                         f"the newest due sweep (max_lag {self.p.max_lag_s:g} s)")
+            else:
+                keep.append(fr)
+        self._ready = keep[1:]
+        return [self._compute(keep[0])]
+
+    @property
+    def due_count(self) -> int:
+        """Frames due and waiting for :meth:`flush` (deferred mode)."""
+        return len(self._ready)
 
     # -- internals -----------------------------------------------------------------------------
     def _check_agent(self, agent: str, topic_agent: str | None, stamp_ns: int,
@@ -368,14 +399,15 @@ class FusionCore:
             self.diag.log("clock_jump_back", f"ego '{c.agent_id}' stamp {c.stamp_ns} ns is "
                                              f"{(last - c.stamp_ns) / 1e9:.1f} s behind: state "
                                              "reset")
-            n = len(self._frames) + sum(len(b) for b in self._buf.values())
+            n = len(self._frames) + len(self._ready) + sum(len(b) for b in self._buf.values())
             if n:
                 self.diag.drops["clock_jump_back"] += n
-            self._frames, self._buf, self._used = [], {}, {}
+            self._frames, self._ready, self._buf, self._used = [], [], {}, {}
             self._last_ego_stamp = self._order_ref = last = None
         if last is not None and c.stamp_ns <= last or any(
-                f.ego.stamp_ns == c.stamp_ns for f in self._frames):
-            same = c.stamp_ns == last or any(f.ego.stamp_ns == c.stamp_ns for f in self._frames)
+                f.ego.stamp_ns == c.stamp_ns for f in self._frames + self._ready):
+            same = c.stamp_ns == last or any(f.ego.stamp_ns == c.stamp_ns
+                                             for f in self._frames + self._ready)
             reason = "duplicate_agent" if same else "out_of_order"
             self.diag.drop(reason, f"ego '{c.agent_id}' stamp {c.stamp_ns} ns does not advance "
                                    f"past {last} ns")
@@ -388,7 +420,7 @@ class FusionCore:
         out = []
         # A newer ego sweep closes the frames still waiting: their window cannot be useful now.
         while self._frames:
-            out.append(self._fire(self._frames.pop(0)))
+            out += self._emit(self._frames.pop(0))
         self._frames.append(_Frame(c, now_ns + int(self.p.wait_s * NS), ahead))
         return out + self._fire_complete(now_ns)
 
@@ -409,7 +441,7 @@ class FusionCore:
                 if any(abs(s - fr.ego.stamp_ns) <= tol for s in self._buf.get(a, {}))}
         if have == expected:
             self._frames.pop(0)
-            return [self._fire(fr)]
+            return self._emit(fr)
         return []
 
     def _select(self, ego: Contribution, ahead: bool = False) -> list[Contribution]:
@@ -451,11 +483,18 @@ class FusionCore:
         # Ego first, then by distance (ties by name), as data/view.py orders a CoopSample.
         return [ego] + [c for _, c in sorted(chosen, key=lambda dc: (dc[0], dc[1].agent_id))]
 
-    def _fire(self, fr: _Frame) -> FusionOutput:
-        ego = fr.ego
+    def _emit(self, fr: _Frame) -> list[FusionOutput]:
+        """A frame is due: it moves the ordering reference now; fused now or at flush()."""
         if not fr.ahead:
-            self._last_ego_stamp = ego.stamp_ns
-            self._order_ref = max(ego.stamp_ns, self._order_ref or ego.stamp_ns)
+            self._last_ego_stamp = fr.ego.stamp_ns
+            self._order_ref = max(fr.ego.stamp_ns, self._order_ref or fr.ego.stamp_ns)
+        if self.p.deferred:
+            self._ready.append(fr)
+            return []
+        return [self._compute(fr)]
+
+    def _compute(self, fr: _Frame) -> FusionOutput:
+        ego = fr.ego
         group = self._select(ego, fr.ahead)
         t0 = time.perf_counter()
         T_map_ego = ego.T_map_sensor

@@ -263,8 +263,16 @@ class FusionNodeParams:
                                      range=(-1.0, 3600.0))
     qos_depth: int = param(30, "per agent topic, reliable keep last N (losses: `dds_lost`)",
                            range=_DEPTH)
-    poll_period_s: float = param(0.01, "timer that fires frames whose window has passed",
+    max_lag_s: float = core_param(FusionParams, "max_lag_s", "s; frames are fused oldest first "
+                                  "once the worker has taken every waiting message; a due frame "
+                                  "this much older than the newest due one is dropped (`behind`): "
+                                  "a node slower than its input fuses recent sweeps, not a "
+                                  "backlog", read_only=False, range=(0.0, 3600.0))
+    poll_period_s: float = param(0.01, "worker poll that fires frames whose window has passed",
                                  range=_PERIOD)
+    malloc_trim_period_s: float = param(10.0, "s; the worker returns freed heap memory to the "
+                                               "OS this often (glibc `malloc_trim`; 0: never)",
+                                        range=(0.0, 3600.0))
     diagnostics_period_s: float = param(1.0, "`/diagnostics` period", range=_PERIOD)
     warn_period_s: float = param(2.0, "warning throttle: one warning per drop reason per period",
                                  range=(0.0, 3600.0))

@@ -7,7 +7,8 @@ the core call; the worker runs those calls one at a time, in arrival order (a po
 cloud that needs it, as before), plus ``poll`` every ``poll_period_s``. Only clouds are bounded
 (``max_clouds`` waiting): when full, the oldest waiting cloud is dropped and counted
 (``queue_overflow``), so the newest sweep is always the one kept. Everything else (poses) is
-bounded by ``max_items``.
+bounded by ``max_items``. ``idle`` (optional) runs whenever the queue has been emptied: the
+fusion node fuses its due frames there, after it has taken every waiting message.
 
 Every ``trim_period_s`` (0: never) the worker asks glibc to hand freed memory back to the OS
 (``malloc_trim(0)``, also inside the worker thread's own arena). Why: the clouds (MB each, a
@@ -58,8 +59,9 @@ class CoreWorker:
 
     def __init__(self, poll: Callable[[], None], drop: Callable[[str, str], None], *,
                  poll_period_s: float = 0.05, max_clouds: int = 4, max_items: int = 1024,
-                 trim_period_s: float = 0.0, name: str = "core worker") -> None:
-        self._poll, self._drop = poll, drop
+                 trim_period_s: float = 0.0, idle: Callable[[], None] | None = None,
+                 name: str = "core worker") -> None:
+        self._poll, self._drop, self._idle = poll, drop, idle
         self._period = float(poll_period_s)
         self._trim_period = float(trim_period_s)
         self.trims = 0
@@ -75,6 +77,11 @@ class CoreWorker:
     @property
     def queued_clouds(self) -> int:
         return self._clouds
+
+    @property
+    def queued(self) -> int:
+        """Items waiting (clouds and the rest)."""
+        return len(self._q)
 
     def submit(self, fn: Callable[[], None], *, cloud: bool = False, what: str = "") -> None:
         """Queue ``fn`` (a core call and its publishing); ``cloud`` items are bounded."""
@@ -122,6 +129,8 @@ class CoreWorker:
                 if time.monotonic() >= next_poll:
                     next_poll = time.monotonic() + self._period
                     self._poll()
+                if self._idle is not None and not self._q:
+                    self._idle()
                 if self._trim_period > 0 and time.monotonic() >= next_trim:
                     next_trim = time.monotonic() + self._trim_period
                     if release_free_memory():
