@@ -205,3 +205,25 @@ def test_fused_pfn_equals_plain_linear_bn_relu_max(train):
     for name, a in fused.named_buffers():  # running statistics updated identically
         torch.testing.assert_close(a, dict(ref.named_buffers())[name], atol=1e-4, rtol=1e-4,
                                    msg=name)
+
+
+def test_inference_pfn_equals_plain_chain():
+    # eval without autograd takes the per-pillar-constant form (no (K, 10) features)
+    pts = cloud(6000, 2, seed=9)
+    p = pillarize(pts, 2, GRID, PillarConfig(max_points_per_pillar=8))
+    torch.manual_seed(1)
+    pfn = PillarFeatureNet(GRID, 16).eval()
+    with torch.no_grad():
+        pfn.norm.weight.uniform_(0.5, 1.5)
+        pfn.norm.weight[5] = -0.9
+        pfn.norm.bias.uniform_(-0.2, 0.2)
+        pfn.norm.running_mean.uniform_(-1, 1)
+        pfn.norm.running_var.uniform_(0.5, 2)
+    ref = pfn.forward_reference(p)
+    with torch.no_grad():
+        fast = pfn(p)
+    assert ref.requires_grad and not fast.requires_grad
+    torch.testing.assert_close(fast, ref.detach(), atol=1e-4, rtol=1e-4)
+    empty = pillarize(pts[:0], 2, GRID, PillarConfig())
+    with torch.no_grad():
+        assert pfn(empty).shape == (0, 16)

@@ -232,3 +232,35 @@ def test_spconv_self_check_falls_back_or_raises(monkeypatch):
     conv.backend = "spconv"
     with pytest.raises(RuntimeError, match="failed its check against the torch backend"):
         conv._forward_spconv_checked(x)
+
+
+@pytest.mark.parametrize("subm", [True, False])
+@pytest.mark.parametrize("p", [0.0, 0.05, 0.4])
+def test_inference_neighbor_table_equals_rulebook(subm, p):
+    # Without autograd the layers run from a neighbour table (one gather + one matmul); with
+    # it, from the rulebook. Same sites, same order, same sums.
+    x, _ = random_sites(3, 17, 23, 6, p, seed=11)
+    if p == 0.0:
+        x = SparseTensor(x.features[:0], x.coords[:0], x.spatial_shape, x.batch_size)
+    conv = (SubMConv2d(6, 5, backend="torch") if subm
+            else SparseConv2d(6, 5, backend="torch"))
+    with torch.no_grad():
+        fast = conv(x)
+    slow = conv(x.replace_features(x.features.clone().requires_grad_(True)))
+    assert slow.features.requires_grad and not fast.features.requires_grad
+    assert torch.equal(fast.coords, slow.coords) and fast.spatial_shape == slow.spatial_shape
+    torch.testing.assert_close(fast.features, slow.features.detach(), atol=1e-5, rtol=1e-5)
+    assert ("subm_nb", 3) in x.cache if subm else ("conv_nb", 3, 2, 1) in x.cache
+
+
+def test_inference_neighbor_table_chunks(monkeypatch):
+    # more sites than one gather chunk: the chunked result is the unchunked one
+    import v2x_ahd_ros.model.sparse_conv as sc
+
+    x, _ = random_sites(2, 20, 20, 4, 0.5, seed=12)
+    conv = SubMConv2d(4, 3, backend="torch")
+    with torch.no_grad():
+        whole = conv(x).features
+        monkeypatch.setattr(sc, "_NEIGHBOR_CHUNK", 7)
+        chunked = conv(x.replace_features(x.features)).features
+    torch.testing.assert_close(chunked, whole, atol=1e-6, rtol=1e-6)

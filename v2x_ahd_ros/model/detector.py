@@ -108,8 +108,10 @@ class V2XAHD(nn.Module):
         return self.student.pillarize(points.to(self.anchors.device), n_agents)
 
     def _encoder(self, p: Pillars) -> Tensor:
+        # The neck's map stays in its (channels-last) layout: compress reads either, and a
+        # copy to the standard layout would cost more than the compression itself.
         enc = self.student
-        return enc.neck(enc.backbone(enc.backbone_input(p, enc.pfn(p)))).contiguous()
+        return enc.neck(enc.backbone(enc.backbone_input(p, enc.pfn(p))))
 
     def _compress(self, feature: Tensor) -> AgentState:
         return AgentState(feature=feature, wire=self.compressor.compress(feature))

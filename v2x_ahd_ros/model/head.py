@@ -13,6 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from ..config import HeadConfig
+from .gemm_conv import conv1x1_nhwc
 
 
 @dataclass
@@ -77,17 +78,6 @@ class AnchorHead(nn.Module):
     def forward_reference(self, x: Tensor) -> HeadOutput:
         """The plain ``nn.Conv2d`` calls (for tests)."""
         return HeadOutput(self.cls(x), self.reg(x), None if self.dir is None else self.dir(x))
-
-
-def conv1x1_nhwc(conv: nn.Conv2d, x: Tensor) -> Tensor:
-    """``conv(x)`` for a 1x1, stride-1 ``conv``: (B, C, H, W) -> (B, C_out, H, W) whose memory is
-    (B, H, W, C_out) (channels_last). Reads ``x`` in either layout without copying it."""
-    b, c, h, w = x.shape
-    cout = conv.out_channels
-    xt = x.permute(0, 2, 3, 1).reshape(b, h * w, c)          # a view for NCHW and NHWC alike
-    wt = conv.weight.view(cout, c).t().expand(b, c, cout)
-    y = torch.bmm(xt, wt) if conv.bias is None else torch.baddbmm(conv.bias, xt, wt)
-    return y.view(b, h, w, cout).permute(0, 3, 1, 2)
 
 
 def empty_detections(device: torch.device | str = "cpu") -> Detections:

@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from v2x_ahd_ros.config import ConfigError
+from v2x_ahd_ros.model.gemm_conv import conv1x1_nhwc, is_patch_deconv, patch_deconv_nhwc
 
 
 def split_channels(total: int, parts: int) -> list[int]:
@@ -63,4 +64,18 @@ class DeconvNeck(nn.Module):
     def forward(self, maps: Sequence[Tensor]) -> Tensor:
         if len(maps) != len(self.branches):
             raise ValueError(f"neck: expected {len(self.branches)} maps, got {len(maps)}")
-        return torch.cat([b(m) for b, m in zip(self.branches, maps, strict=True)], dim=1)
+        branch = self._branch_gemm if not torch.is_grad_enabled() else nn.Module.__call__
+        return torch.cat([branch(b, m) for b, m in zip(self.branches, maps, strict=True)], dim=1)
+
+    @staticmethod
+    def _branch_gemm(branch: nn.Module, x: Tensor) -> Tensor:
+        """Inference: the branch's convolution as one matrix product where it is one (an
+        upsampling whose kernel equals its stride, a 1x1 conv), then its BN and ReLU."""
+        conv = branch[0]
+        if is_patch_deconv(conv):
+            y = patch_deconv_nhwc(conv, x)
+        elif isinstance(conv, nn.Conv2d) and conv.kernel_size == (1, 1) and conv.stride == (1, 1):
+            y = conv1x1_nhwc(conv, x)
+        else:
+            y = conv(x)
+        return branch[1:](y)

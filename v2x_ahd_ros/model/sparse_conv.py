@@ -6,6 +6,10 @@ Backends:
   lookup; the convolution is then, per offset, gather -> matmul -> ``index_add_``. Runs on CPU and
   CUDA, needs no compiled code. Rulebooks are cached on the tensor's ``cache`` dict, which
   submanifold layers pass on unchanged, so all SubM layers of one stage share one rulebook.
+  Without autograd (inference) the same convolution runs from a neighbour table instead: per
+  output site the input row under each offset, so one gather of (sites, kh*kw*Cin) and one
+  matmul replace the per-offset gathers, matmuls and scatters (same sums; ~3-4x less time on a
+  real sweep, where the small per-offset ops cost more in overhead than in arithmetic).
 - ``spconv``: optional adapter (CUDA only, imported lazily). spconv 2.3's CPU path is unusable
   (backward needs CUDA, its OpenMP scatter races; see shared/notes/compute.md), so it is never
   used on CPU. Written without a GPU or spconv to test it on, so the first call of each layer
@@ -183,6 +187,97 @@ def strided_rulebook(x: SparseTensor, kernel_size: int, stride: int, padding: in
         (out_keys // plane, (out_keys % plane) // wo, out_keys % wo), dim=1
     )
     return Rulebook(ins, out_idx, out_coords, (ho, wo), identity_k=None)
+
+
+@dataclass
+class NeighborTable:
+    """Per output site, the input row under each kernel offset (row-major over kh x kw, as in
+    ``Rulebook``); where no input site lies, the row is ``num_in`` (a zero row appended to the
+    input features)."""
+
+    index: Tensor           # (M_out, kh * kw) int64
+    out_coords: Tensor
+    out_shape: tuple[int, int]
+    num_in: int
+
+    @property
+    def num_out(self) -> int:
+        return int(self.out_coords.shape[0])
+
+
+def _offsets(kernel_size: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """(1, k*k) row and column offsets, row-major over the kernel."""
+    k = torch.arange(kernel_size, device=device)
+    ky, kx = torch.meshgrid(k, k, indexing="ij")
+    return ky.reshape(1, -1), kx.reshape(1, -1)
+
+
+def subm_neighbors(x: SparseTensor, kernel_size: int) -> NeighborTable:
+    """Neighbour table of a submanifold convolution (outputs at the input sites)."""
+    r = kernel_size // 2
+    grid = _index_grid(x.coords, x.batch_size, x.spatial_shape, r)
+    ky, kx = _offsets(kernel_size, x.coords.device)
+    b, y, xx = x.coords.unbind(1)
+    # output (y, x) reads input (y + ky - r, x + kx - r); the grid is padded by r.
+    nb = grid[b[:, None], y[:, None] + ky, xx[:, None] + kx]
+    nb = torch.where(nb >= 0, nb, x.num_sites)
+    return NeighborTable(nb, x.coords, x.spatial_shape, x.num_sites)
+
+
+def strided_neighbors(x: SparseTensor, kernel_size: int, stride: int, padding: int
+                      ) -> NeighborTable:
+    """Neighbour table of a regular (strided) sparse convolution. Its output sites are those
+    of ``strided_rulebook`` in the same (b, y, x) order: every cell whose window holds an
+    active input, i.e. the max-pool of the occupancy with the convolution's geometry."""
+    h, w = x.spatial_shape
+    b, y, xx = x.coords.unbind(1)
+    occ = torch.zeros(x.batch_size, 1, h, w, device=x.coords.device)
+    occ[b, 0, y, xx] = 1.0
+    reach = F.max_pool2d(occ, kernel_size, stride, padding)[:, 0] > 0     # (B, ho, wo)
+    out_coords = reach.nonzero()                                           # row-major order
+    grid = _index_grid(x.coords, x.batch_size, x.spatial_shape, padding)
+    ky, kx = _offsets(kernel_size, x.coords.device)
+    ob, oy, ox = out_coords.unbind(1)
+    # output (oy, ox) reads input (oy * stride - padding + ky, ...); the grid is padded by
+    # ``padding``, and the furthest row read, (ho - 1) * stride + k - 1, lies inside it.
+    nb = grid[ob[:, None], oy[:, None] * stride + ky, ox[:, None] * stride + kx]
+    nb = torch.where(nb >= 0, nb, x.num_sites)
+    return NeighborTable(nb, out_coords, tuple(reach.shape[1:]), x.num_sites)
+
+
+def get_neighbors(
+    x: SparseTensor, kernel_size: int, stride: int, padding: int, subm: bool
+) -> NeighborTable:
+    """Cached neighbour table for ``x``'s sites (SubM layers of a stage share one)."""
+    key = ("subm_nb", kernel_size) if subm else ("conv_nb", kernel_size, stride, padding)
+    nt = x.cache.get(key)
+    if nt is None:
+        with torch.no_grad():
+            nt = subm_neighbors(x, kernel_size) if subm else strided_neighbors(
+                x, kernel_size, stride, padding
+            )
+        x.cache[key] = nt
+    return nt
+
+
+# rows per gather of the neighbour convolution: bounds its (rows, k*k*Cin) buffer
+_NEIGHBOR_CHUNK = 32768
+
+
+def neighbor_conv(feats: Tensor, weight: Tensor, nt: NeighborTable) -> Tensor:
+    """A [Cout, Cin, kh, kw] weight through a neighbour table, (M_in, Cin) -> (M_out, Cout);
+    no autograd (``rulebook_conv`` is the differentiable form of the same sums)."""
+    cout, cin, kh, kw = weight.shape
+    # [Cout, Cin, kh, kw] -> [kh*kw*Cin, Cout]: offset-major, matching the gathered rows
+    w = weight.permute(2, 3, 1, 0).reshape(kh * kw * cin, cout)
+    feats, w = autocast_inputs(feats, w)
+    padded = torch.cat((feats, feats.new_zeros(1, cin)))
+    out = feats.new_empty(nt.num_out, cout)
+    for s in range(0, nt.num_out, _NEIGHBOR_CHUNK):     # a few chunks at most
+        idx = nt.index[s:s + _NEIGHBOR_CHUNK]
+        gathered = padded.index_select(0, idx.reshape(-1)).view(idx.shape[0], kh * kw * cin)
+        torch.mm(gathered, w.to(gathered.dtype), out=out[s:s + _NEIGHBOR_CHUNK])
+    return out
 
 
 def get_rulebook(
@@ -382,8 +477,13 @@ class _SparseConvBase(nn.Module):
         return self._forward_torch(x)
 
     def _forward_torch(self, x: SparseTensor) -> SparseTensor:
-        rb = get_rulebook(x, self.kernel_size, self.stride, self.padding, self.subm)
-        out = rulebook_conv(x.features, self.weight, rb)
+        if torch.is_grad_enabled() and (x.features.requires_grad or self.weight.requires_grad):
+            rb: Rulebook | NeighborTable = get_rulebook(
+                x, self.kernel_size, self.stride, self.padding, self.subm)
+            out = rulebook_conv(x.features, self.weight, rb)
+        else:       # inference: the neighbour-table form of the same convolution
+            rb = get_neighbors(x, self.kernel_size, self.stride, self.padding, self.subm)
+            out = neighbor_conv(x.features, self.weight, rb)
         if self.bias is not None:
             out = out + self.bias
         if self.subm:
