@@ -26,6 +26,7 @@ from __future__ import annotations
 import functools
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -250,14 +251,8 @@ def get_neighbors(
 ) -> NeighborTable:
     """Cached neighbour table for ``x``'s sites (SubM layers of a stage share one)."""
     key = ("subm_nb", kernel_size) if subm else ("conv_nb", kernel_size, stride, padding)
-    nt = x.cache.get(key)
-    if nt is None:
-        with torch.no_grad():
-            nt = subm_neighbors(x, kernel_size) if subm else strided_neighbors(
-                x, kernel_size, stride, padding
-            )
-        x.cache[key] = nt
-    return nt
+    return _cached(x, key, lambda: subm_neighbors(x, kernel_size) if subm
+                   else strided_neighbors(x, kernel_size, stride, padding))
 
 
 # rows per gather of the neighbour convolution: bounds its (rows, k*k*Cin) buffer
@@ -285,14 +280,18 @@ def get_rulebook(
 ) -> Rulebook:
     """Cached rulebook for ``x``'s sites (computed once per site set and geometry)."""
     key = ("subm", kernel_size) if subm else ("conv", kernel_size, stride, padding)
-    rb = x.cache.get(key)
-    if rb is None:
+    return _cached(x, key, lambda: subm_rulebook(x, kernel_size) if subm
+                   else strided_rulebook(x, kernel_size, stride, padding))
+
+
+def _cached(x: SparseTensor, key: tuple[Any, ...], build: Callable[[], Any]) -> Any:
+    """``x.cache[key]``, built once (without autograd) when missing."""
+    table = x.cache.get(key)
+    if table is None:
         with torch.no_grad():
-            rb = subm_rulebook(x, kernel_size) if subm else strided_rulebook(
-                x, kernel_size, stride, padding
-            )
-        x.cache[key] = rb
-    return rb
+            table = build()
+        x.cache[key] = table
+    return table
 
 
 # ----------------------------------------------------------------------------------------------
