@@ -7,7 +7,9 @@ Pillar backbone and with the dense PointPillar backbone under the same neck, and
 sparse vs dense ratio from the same run. Per-stage rows time each stage
 alone on its real input (detached, so backward stops there); sparse rows include building their
 rulebooks. ``--extras``: train-step times of compact-grid student options, channels_last on/off, and
-the sparse conv's custom autograd Function against plain autograd.
+the sparse conv's custom autograd Function against plain autograd. ``--inference-forms``: the
+inference forms of the compact_v2 student (neighbour-table sparse convolution, matrix-product
+neck, PFN with per-pillar constants) against the training forms of the same layers, side by side.
 
     PYTHONPATH=. .venv/bin/python bench/bench_encoder.py     # ~2 min on a quiet 2-core CPU
     PYTHONPATH=. .venv/bin/python bench/bench_encoder.py --threads 1 --repeats 3 --extras
@@ -35,7 +37,13 @@ from v2x_ahd_ros.config import Config, EncoderConfig, GridSpec, PillarConfig, lo
 from v2x_ahd_ros.model.backbones import PointPillarBackbone, SparePillarBackbone
 from v2x_ahd_ros.model.encoder import Encoder, build_encoder
 from v2x_ahd_ros.model.pillars import pillarize, scatter_to_bev
-from v2x_ahd_ros.model.sparse_conv import SparseTensor, get_rulebook, rulebook_conv
+from v2x_ahd_ros.model.sparse_conv import (
+    SparseTensor,
+    get_neighbors,
+    get_rulebook,
+    neighbor_conv,
+    rulebook_conv,
+)
 
 KITTI = "/work/shared/data/kitti_sample/velodyne"
 # the two densest of the six sample sweeps (11.0k and 10.5k pillars on the paper grid)
@@ -246,6 +254,9 @@ def main() -> None:
     ap.add_argument("--extras", action="store_true",
                     help="also time compact student options, channels_last on/off and the "
                          "custom autograd Function against plain autograd (~2 min more)")
+    ap.add_argument("--inference-forms", action="store_true",
+                    help="only compare the compact_v2 student's inference forms with the "
+                         "training forms of the same layers (one sweep, B=1)")
     ap.add_argument("--clock", choices=("auto", "wall", "process"), default="auto",
                     help="process = CPU time of this process: stable on a shared machine, "
                          "meaningful with 1 thread (auto: process if --threads 1, else wall)")
@@ -263,6 +274,10 @@ def main() -> None:
           f"times: best of {args.repeats} after a warm-up, {clock} clock; "
           f"KITTI sweeps {', '.join(SWEEPS)}")
     t_start = time.perf_counter()
+    if args.inference_forms:
+        inference_forms(args.repeats)
+        print(f"\nbench wall time {time.perf_counter() - t_start:.0f} s")
+        return
     summary = []
     for grid_name in args.grids.split(","):
         cfg = team_config(grid_name)
@@ -320,6 +335,44 @@ def extras(repeats: int) -> None:
         ms = best_of(fwd_bwd(lambda: enc(points, 1).feature), repeats)
         print(f"  channels_last={cl!s:5s} {ms:8.1f} ms")
     autograd_comparison(points, repeats)
+
+
+def inference_forms(repeats: int) -> None:
+    """compact_v2's student, eval, no autograd, one real sweep: each layer group in its
+    inference form and in the form training uses (tables built inside the timing)."""
+    cfg = team_config("compact_v2")
+    enc = build_encoder(cfg.student, cfg.pillars, cfg.grid).eval()
+    points = load_points(1, cfg.grid)
+    with torch.no_grad():
+        p = enc.pillarize(points, 1)
+        pf = enc.pfn(p)
+        x = SparseTensor(pf, p.coords, p.shape_hw, 1)
+        layers = [m for stage in enc.backbone.stages for blk in stage for m in blk[:1]]
+
+        def sparse(table: Callable, conv: Callable) -> Callable[[], None]:
+            def run() -> None:
+                y = fresh(x, False)
+                for layer in layers:
+                    t = table(y, 3, layer.stride, layer.padding, layer.subm)
+                    f = conv(y.features, layer.weight, t)
+                    y = (y.replace_features(f) if layer.subm
+                         else SparseTensor(f, t.out_coords, t.out_shape, 1))
+            return run
+
+        maps = enc.backbone(x)
+        rows = [
+            ("PFN", lambda: enc.pfn(p), lambda: enc.pfn.forward_reference(p)),
+            (f"sparse convs ({len(layers)} layers, {x.num_sites} sites)",
+             sparse(get_neighbors, neighbor_conv), sparse(get_rulebook, rulebook_conv)),
+            ("neck", lambda: enc.neck(maps),
+             lambda: torch.cat([b(m) for b, m in zip(enc.neck.branches, maps, strict=True)], 1)),
+        ]
+        print(f"\n== compact_v2 student inference forms, {points.shape[0]} points, "
+              f"{p.num_pillars} pillars (no autograd)")
+        print(f"{'layers':44s} {'inference form ms':>18s} {'training form ms':>17s} {'ratio':>6s}")
+        for name, fast, slow in rows:
+            a, b = best_of(fast, repeats), best_of(slow, repeats)
+            print(f"{name:44s} {a:18.2f} {b:17.2f} {b / a:6.2f}")
 
 
 if __name__ == "__main__":

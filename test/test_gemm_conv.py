@@ -1,5 +1,6 @@
 """The matrix-product forms of the 1x1 convolution and of the neck's upsampling equal the
-torch modules, and the inference paths that use them (neck, compressor) equal the autograd ones."""
+torch modules; the neck and the compressor without autograd (channels-last input) equal their
+autograd forward, and the wire map leaves in the standard layout."""
 
 from __future__ import annotations
 

@@ -10,7 +10,6 @@ import torch
 from torch import Tensor, nn
 
 from ..config import CompressionConfig
-from .gemm_conv import conv1x1_nhwc
 
 
 class Compressor(nn.Module):
@@ -41,12 +40,9 @@ class Compressor(nn.Module):
         if feature.dim() != 4 or feature.shape[1] != self.channels:
             raise ValueError(
                 f"compress: expected (A, {self.channels}, H, W), got {tuple(feature.shape)}")
-        if torch.is_grad_enabled():
-            return self.encoder(feature)
-        # inference: the 1x1 conv as one matrix product that reads either layout (the neck's
-        # map is channels-last); the wire map comes out standard (contiguous)
-        y = self.encoder[1:](conv1x1_nhwc(self.encoder[0], feature))
-        return y.contiguous()
+        # The agent side hands over the neck's channels-last map as it is (copying it to the
+        # standard layout costs more than this convolution); the wire map leaves standard.
+        return self.encoder(feature).contiguous()
 
     def decompress(self, compressed: Tensor) -> Tensor:
         if compressed.dim() != 4 or compressed.shape[1] != self.wire_channels:

@@ -1,11 +1,12 @@
 """Convolutions that are one matrix product, written as one (``torch.bmm`` / ``torch.mm``).
 
-On CPU these beat ``nn.Conv2d`` / ``nn.ConvTranspose2d`` by several times at the sizes of this
-model: a 1x1 convolution has no single-thread fast path (``slow_conv2d``), and a transposed
-convolution whose kernel equals its stride (the neck's upsampling) runs as a general
-``slow_conv_transpose2d`` though no two input cells write the same output cell. Both read and
-write the channels-last layout (B, H, W, C), which the backbone already uses. Same sums as the
-modules (tests compare them); the modules keep their weights, so checkpoints do not change.
+On this CPU: a 1x1 convolution has no single-thread fast path (``slow_conv2d``), and a
+transposed convolution whose kernel equals its stride (the neck's upsampling) runs as a general
+``slow_conv_transpose2d`` though no two input cells write the same output cell; the matrix
+product of the neck's 8x upsampling takes 1.45 ms against the module's 2.67 ms (compact_v2, one
+KITTI sweep, one thread; the 2x and 4x ones are even). Both read and write the channels-last
+layout (B, H, W, C) that the backbone uses. Same sums as the modules (tests compare them); the
+modules keep their weights, so checkpoints do not change.
 """
 
 from __future__ import annotations

@@ -8,8 +8,8 @@ Backends:
   submanifold layers pass on unchanged, so all SubM layers of one stage share one rulebook.
   Without autograd (inference) the same convolution runs from a neighbour table instead: per
   output site the input row under each offset, so one gather of (sites, kh*kw*Cin) and one
-  matmul replace the per-offset gathers, matmuls and scatters (same sums; ~3-4x less time on a
-  real sweep, where the small per-offset ops cost more in overhead than in arithmetic).
+  matmul replace the per-offset gathers, matmuls and scatters (same sums; 1.6x less time for
+  compact_v2's student on a real sweep, ``bench/bench_encoder.py --inference-forms``).
 - ``spconv``: optional adapter (CUDA only, imported lazily). spconv 2.3's CPU path is unusable
   (backward needs CUDA, its OpenMP scatter races; see shared/notes/compute.md), so it is never
   used on CPU. Written without a GPU or spconv to test it on, so the first call of each layer
