@@ -36,7 +36,7 @@ import torch
 from v2x_ahd_ros.config import Config, EncoderConfig, GridSpec, PillarConfig, load_config
 from v2x_ahd_ros.model.backbones import PointPillarBackbone, SparePillarBackbone
 from v2x_ahd_ros.model.encoder import Encoder, build_encoder
-from v2x_ahd_ros.model.pillars import pillarize, scatter_to_bev
+from v2x_ahd_ros.model.pillars import Pillars, pillarize, scatter_to_bev
 from v2x_ahd_ros.model.sparse_conv import (
     SparseTensor,
     get_neighbors,
@@ -337,9 +337,16 @@ def extras(repeats: int) -> None:
     autograd_comparison(points, repeats)
 
 
+def pfn_with_autograd(enc: Encoder, p: Pillars) -> torch.Tensor:
+    """The PFN's fused form (what training runs), here in eval with the running statistics."""
+    with torch.enable_grad():
+        return enc.pfn(p)
+
+
 def inference_forms(repeats: int) -> None:
-    """compact_v2's student, eval, no autograd, one real sweep: each layer group in its
-    inference form and in the form training uses (tables built inside the timing)."""
+    """compact_v2's student in eval, one real sweep: each layer group in its inference form
+    and in the form training uses, which eval ran before the inference forms (sparse tables
+    built inside the timing)."""
     cfg = team_config("compact_v2")
     enc = build_encoder(cfg.student, cfg.pillars, cfg.grid).eval()
     points = load_points(1, cfg.grid)
@@ -361,7 +368,7 @@ def inference_forms(repeats: int) -> None:
 
         maps = enc.backbone(x)
         rows = [
-            ("PFN", lambda: enc.pfn(p), lambda: enc.pfn.forward_reference(p)),
+            ("PFN", lambda: enc.pfn(p), lambda: pfn_with_autograd(enc, p)),
             (f"sparse convs ({len(layers)} layers, {x.num_sites} sites)",
              sparse(get_neighbors, neighbor_conv), sparse(get_rulebook, rulebook_conv)),
             ("neck", lambda: enc.neck(maps),
