@@ -271,7 +271,7 @@ def neighbor_conv(feats: Tensor, weight: Tensor, nt: NeighborTable) -> Tensor:
     for s in range(0, nt.num_out, _NEIGHBOR_CHUNK):     # a few chunks at most
         idx = nt.index[s:s + _NEIGHBOR_CHUNK]
         gathered = padded.index_select(0, idx.reshape(-1)).view(idx.shape[0], kh * kw * cin)
-        torch.mm(gathered, w.to(gathered.dtype), out=out[s:s + _NEIGHBOR_CHUNK])
+        torch.mm(gathered, w, out=out[s:s + _NEIGHBOR_CHUNK])
     return out
 
 
