@@ -67,7 +67,12 @@ class Rig:
         self.enc = {a: self._encoder(a) for a in AGENTS}
         self.fusion = NodeProcess("fusion", {**self.common, "ego_id": "cav_0",
                                              "agents": list(AGENTS), "wait_s": 0.25,
-                                             "max_age_s": 0.15, "ego_sensor_height": 1.8},
+                                             "max_age_s": 0.15, "ego_sensor_height": 1.8,
+                                             # These tests count one frame per ego sweep: a
+                                             # fusion slower than 10 Hz on a loaded CPU lags
+                                             # here instead of dropping `behind` (that policy
+                                             # is tested in the core tests and the soak).
+                                             "max_lag_s": 30.0},
                                   self.env, tmp, namespace="/cav_0")
         self.relay = self._relay("feature", ["--map", "/cav_1/feature_tx:/cav_1/feature"])
         self.probe = Probe(domain, "faults_probe")
