@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import re
 import sys
+from collections.abc import Callable
 from typing import Any
 
 from geometry_msgs.msg import Point, PoseStamped
@@ -260,8 +261,8 @@ class FusionNode(ManagedNode):
         if msg is None:
             return
         t, n = now_ns(self), len(raw)
-        self._submit(agent, lambda: self.core.on_feature_msg(msg, t, topic_agent=agent,
-                                                             nbytes=n), "feature")
+        self._submit(lambda: self.core.on_feature_msg(msg, t, topic_agent=agent, nbytes=n),
+                     f"feature of '{agent}'")
 
     @guarded
     def _on_attestation(self, agent: str, raw: bytes) -> None:
@@ -270,7 +271,7 @@ class FusionNode(ManagedNode):
         msg = self._decode(raw, self._feature_class(), agent, "attestation")
         if msg is not None:
             t = now_ns(self)
-            self._submit(None, lambda: self.core.on_attestation(msg, t, topic_agent=agent),
+            self._submit(lambda: self.core.on_attestation(msg, t, topic_agent=agent),
                          f"attestation of '{agent}'")
 
     @guarded
@@ -283,9 +284,9 @@ class FusionNode(ManagedNode):
         if msg is None:
             return
         ds, t, n = detections_to_boxes(msg), now_ns(self), len(raw)
-        self._submit(agent, lambda: self.core.on_detections(
+        self._submit(lambda: self.core.on_detections(
             agent, stamp_ns(msg.header.stamp), ds.boxes, ds.scores, n, t, msg.header.frame_id),
-            "detections")
+            f"detections of '{agent}'")
 
     @guarded
     def _on_points(self, agent: str, raw: bytes) -> None:
@@ -307,8 +308,8 @@ class FusionNode(ManagedNode):
                                                   f"{stats.nonfinite_intensity} NaN/Inf "
                                                   "intensities set to 0")
         t, n = now_ns(self), len(raw)
-        self._submit(agent, lambda: self.core.on_points(agent, stamp, pts, n, t,
-                                                        msg.header.frame_id), "shared cloud")
+        self._submit(lambda: self.core.on_points(agent, stamp, pts, n, t, msg.header.frame_id),
+                     f"shared cloud of '{agent}'")
 
     @guarded
     def _on_pose(self, agent: str, raw: bytes) -> None:
@@ -324,13 +325,12 @@ class FusionNode(ManagedNode):
                                        f"{stamp_ns(msg.header.stamp)} ns: {exc}")
             return
         t = now_ns(self)
-        self._submit(None, lambda: self.core.on_shared_pose(agent, stamp_ns(msg.header.stamp),
-                                                            T, t), f"shared pose of '{agent}'")
+        self._submit(lambda: self.core.on_shared_pose(agent, stamp_ns(msg.header.stamp), T, t),
+                     f"shared pose of '{agent}'")
 
-    def _submit(self, agent: str | None, call: Any, what: str) -> None:
+    def _submit(self, call: Callable[[], list[FusionOutput]], what: str) -> None:
         """Queue a core call (and the publishing of what it returns) on the worker."""
-        where = f"{what} of '{agent}'" if agent is not None else what
-        self.worker.submit(lambda: self._publish(call()), what=where)
+        self.worker.submit(lambda: self._publish(call()), what=what)
 
     @guarded
     def _on_poll(self) -> None:
