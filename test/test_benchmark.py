@@ -58,6 +58,9 @@ def test_quick_benchmark_writes_every_table(quick):
     ws = json.loads((out / "runs" / "v2xahd" / "warm_start.json").read_text())
     assert ws["loaded"]["teacher.backbone"] > 0           # the teacher from pre_early
     assert any(m.startswith("fusion.") for m in ws["kept"])     # MSA: nothing to take it from
+    # Late fusion runs the ego-only detector of `none` on every agent: its samples gather the
+    # other agents (the checkpoint's max_agents 1 describes its training views only).
+    assert evals["none"]["mean_agents"] == 1.0 and evals["late"]["mean_agents"] > 1.0
     # Bytes: none shares nothing, where2comm's sparse messages are smaller than dense MSA's.
     assert evals["none"]["bytes_per_message"] == 0
     assert 0 < evals["where2comm"]["bytes_per_message"] < evals["v2xahd"]["bytes_per_message"]
@@ -311,3 +314,17 @@ def test_late_bytes_count_the_boxes_each_agent_shares():
     assert n >= 2 and sum(counts) > 0
     assert got == pytest.approx(np.mean(counts) * LATE_BYTES_PER_BOX)
     assert message_bytes(model, batch, "none") == 0.0
+
+
+def test_eval_sample_agents_follow_the_mode_not_an_ego_only_checkpoint():
+    from v2x_ahd_ros.config import Config, DataConfig
+    from v2x_ahd_ros.eval.cli import EvalInputError, sample_max_agents
+
+    solo = dataclasses.replace(Config(), data=dataclasses.replace(DataConfig(), max_agents=1))
+    three = dataclasses.replace(Config(), data=dataclasses.replace(DataConfig(), max_agents=3))
+    assert sample_max_agents(solo, "none") == 1
+    assert sample_max_agents(solo, "late") == DataConfig().max_agents > 1
+    assert sample_max_agents(three, "late") == 3 and sample_max_agents(three, "intermediate") == 3
+    assert sample_max_agents(solo, "late", 2) == 2
+    with pytest.raises(EvalInputError, match="--max-agents 0"):
+        sample_max_agents(solo, "late", 0)

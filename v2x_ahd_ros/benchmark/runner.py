@@ -369,19 +369,21 @@ CACHE_MAX_FRAMES = 50     # small evaluations (--quick) keep their samples in me
 
 def eval_samples(bags: Sequence[Path], cfg: Any, cond: tuple[str, float, float, int],
                  egos: str, max_frames: int | None, frame_stride: int = 1,
-                 protocol: str = "v2") -> list[Any] | Any:
+                 protocol: str = "v2", max_agents: int | None = None) -> list[Any] | Any:
     """The test samples of one condition (data/conditions.py): every ``frame_stride``-th
-    frame of every test scenario (each with all its egos), at most ``max_frames`` samples."""
+    frame of every test scenario (each with all its egos), at most ``max_frames`` samples;
+    ``max_agents`` per sample (default the checkpoint's)."""
     from ..data.conditions import condition_samples
     from ..data.view import every_kth_frame
     from ..eval.evaluator import PROTOCOLS
 
-    key = (tuple(map(str, bags)), cfg.grid, cfg.data.comm_range, cfg.data.max_agents, cond,
+    n_agents = cfg.data.max_agents if max_agents is None else max_agents
+    key = (tuple(map(str, bags)), cfg.grid, cfg.data.comm_range, n_agents, cond,
            egos, max_frames, frame_stride, protocol)
     if key in _SAMPLE_CACHE:
         return _SAMPLE_CACHE[key]
     _, sxy, syaw, k = cond
-    it = condition_samples(bags, cfg.grid, cfg.data.comm_range, cfg.data.max_agents, egos,
+    it = condition_samples(bags, cfg.grid, cfg.data.comm_range, n_agents, egos,
                            pose_noise=(sxy, syaw), latency_frames=k,
                            keep_ego_box=PROTOCOLS[protocol].ego_box_is_gt)
     it = itertools.islice(every_kth_frame(it, frame_stride), max_frames)
@@ -414,7 +416,7 @@ def run_eval(ev: EvalRun, ckpt: Path, data: Path, out_root: Path, max_frames: in
     import torch
 
     from ..data.dataset import collate
-    from ..eval.cli import make_frame
+    from ..eval.cli import make_frame, sample_max_agents
     from ..eval.evaluator import evaluate
     from ..model.checkpoint import load_checkpoint
 
@@ -427,7 +429,9 @@ def run_eval(ev: EvalRun, ckpt: Path, data: Path, out_root: Path, max_frames: in
     eval_range = cfg.grid.as_array()
     bags = test_bags(data)
     frames, nbytes, n_agents = [], [], []
-    samples = eval_samples(bags, cfg, ev.condition, egos, max_frames, frame_stride, protocol)
+    # The same rule as v2x-ahd-eval: late fusion of the ego-only detector gathers every agent.
+    samples = eval_samples(bags, cfg, ev.condition, egos, max_frames, frame_stride, protocol,
+                           sample_max_agents(cfg, ev.strategy))
     with torch.no_grad():
         for sample in samples:
             batch = collate([sample])

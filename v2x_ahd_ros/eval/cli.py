@@ -47,6 +47,25 @@ from .evaluator import (
 log = logging.getLogger("v2x_ahd_eval")
 
 
+def sample_max_agents(cfg: Any, fusion_mode: str, override: int | None = None) -> int:
+    """Agents an evaluation sample gathers (ego included): ``override``, else the checkpoint's
+    ``data.max_agents``. A checkpoint trained on the ego alone (``max_agents`` 1, the none
+    method's) evaluated in a cooperative mode (late fusion of that single-agent detector) gets
+    the default of ``DataConfig`` instead: its 1 describes its training views, not the
+    cooperation, and would make late fusion the ego alone."""
+    from ..config import DataConfig
+    from ..strategy import get_strategy
+
+    if override is not None:
+        if override < 1:
+            raise EvalInputError(f"--max-agents {override} must be >= 1")
+        return int(override)
+    n = int(cfg.data.max_agents)
+    if n == 1 and not get_strategy(fusion_mode).ego_only:
+        return DataConfig().max_agents
+    return n
+
+
 class EvalInputError(RuntimeError):
     """A bag or checkpoint cannot be evaluated; the message names file, topic and stamp."""
 
@@ -159,10 +178,12 @@ def checkpoint_frames(checkpoint: str | Path, bags: Sequence[str | Path],
                       max_frames: int | None = None, *,
                       protocol: str = "opencood", frame_stride: int = 1,
                       pose_noise: tuple[float, float] = (0.0, 0.0), latency_frames: int = 0,
-                      noise_seed: int = 0) -> Iterator[FrameResult]:
+                      noise_seed: int = 0, max_agents: int | None = None
+                      ) -> Iterator[FrameResult]:
     """FrameResults of a model run through the training view on ``bags``; ``frame_stride`` k
     scores every k-th frame of each bag (every ego of it), the first one included;
-    ``pose_noise`` / ``latency_frames``: the robustness conditions (data/conditions.py)."""
+    ``pose_noise`` / ``latency_frames``: the robustness conditions (data/conditions.py);
+    ``max_agents``: see :func:`sample_max_agents`."""
     import torch
 
     from ..data.conditions import condition_samples
@@ -172,7 +193,8 @@ def checkpoint_frames(checkpoint: str | Path, bags: Sequence[str | Path],
 
     torch.set_num_threads(min(2, torch.get_num_threads()))
     model, cfg, _ = load_checkpoint(checkpoint, map_location=device)
-    samples = condition_samples(bags, cfg.grid, cfg.data.comm_range, cfg.data.max_agents, egos,
+    n_agents = sample_max_agents(cfg, fusion_mode, max_agents)
+    samples = condition_samples(bags, cfg.grid, cfg.data.comm_range, n_agents, egos,
                                 pose_noise=pose_noise, latency_frames=latency_frames,
                                 seed=noise_seed,
                                 keep_ego_box=PROTOCOLS[protocol].ego_box_is_gt)
@@ -258,6 +280,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--latency-frames", type=int, default=0, metavar="K",
                    help="with --checkpoint: the other agents' data K sweeps late (robustness)")
     p.add_argument("--noise-seed", type=int, default=0, help="seed of --pose-noise")
+    p.add_argument("--max-agents", type=int, default=None, metavar="N",
+                   help="with --checkpoint: agents per sample, ego included (default: the "
+                        "checkpoint's data.max_agents; for a single-agent checkpoint in a "
+                        "cooperative mode, e.g. late, the data default 5)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--strict", action="store_true", help="fail on any bad or unmatched message")
     p.add_argument("--out-json", type=Path, default=None)
@@ -290,7 +316,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                        frame_stride=args.frame_stride,
                                        pose_noise=tuple(args.pose_noise),
                                        latency_frames=args.latency_frames,
-                                       noise_seed=args.noise_seed)
+                                       noise_seed=args.noise_seed, max_agents=args.max_agents)
             source = {"checkpoint": str(args.checkpoint), "bags": [str(b) for b in args.bags],
                       "fusion_mode": args.fusion_mode, "frame_stride": args.frame_stride,
                       "pose_noise": list(args.pose_noise),
