@@ -440,8 +440,8 @@ def test_lagging_ego_still_fuses_an_agent_that_ran_ahead(runner, scene, feats):
 def test_deferred_frames_fuse_oldest_first_and_drop_what_lags(runner, scene, feats):
     """deferred (the node): due frames wait for flush(), which fuses them one at a time, oldest
     first; a node that fell behind (8 ego sweeps and their partner features taken at once)
-    drops, as ``behind``, the frames more than max_lag_s older than the newest due one, and a
-    due frame keeps its place in the ordering rules."""
+    drops, as ``behind``, the frames more than max_lag_s older than the newest due one; a due
+    frame keeps its place in the ordering rules and the input it had when it became due."""
     diag, msgs = _diag()
     fus = FusionCore(FusionParams(ego_id="cav_0", agents=("cav_0", "cav_1"), wait_s=0.05,
                                   max_age_s=0.15, deferred=True, max_lag_s=0.25), runner, diag)
@@ -463,6 +463,8 @@ def test_deferred_frames_fuse_oldest_first_and_drop_what_lags(runner, scene, fea
     assert fus.poll(now + 60 * MS) == [] and fus.due_count == 1   # due (window passed)
     fus.on_feature(_fields_at(feats, "cav_0", T0 + 800 * MS), now, "cav_0")
     assert diag.drops["duplicate_agent"] == 1
+    # Its input was fixed when it became due: a partner arriving while it waits is not in it.
+    fus.on_feature(_fields_at(feats, "cav_1", T0 + 800 * MS), now, "cav_1")
     (o,) = fus.flush()
     assert o.stamp_ns == T0 + 800 * MS and o.agents == ["cav_0"]
 

@@ -103,6 +103,8 @@ class _Frame:
     ego: Contribution
     deadline_ns: int
     ahead: bool = False          # the ego stamp was ahead of the clock when it arrived
+    # What it fuses, chosen when the frame became due (what arrives later is not its input).
+    group: list[Contribution] = field(default_factory=list)
 
 
 class PosePairer:
@@ -343,7 +345,8 @@ class FusionCore:
         keep = []
         for fr in self._ready:
             if newest - fr.ego.stamp_ns > lag:
-                self.diag.drop("behind", f"ego sweep at stamp {fr.ego.stamp_ns} ns not fused: "
+                self.diag.drop("behind", f"ego sweep at stamp {fr.ego.stamp_ns} ns not fused "
+                                         f"(with {len(fr.group) - 1} other agent(s)): "
                                          f"{(newest - fr.ego.stamp_ns) / 1e6:.0f} ms older than "
                                          f"the newest due sweep (max_lag {self.p.max_lag_s:g} s)")
             else:
@@ -484,18 +487,19 @@ class FusionCore:
         return [ego] + [c for _, c in sorted(chosen, key=lambda dc: (dc[0], dc[1].agent_id))]
 
     def _emit(self, fr: _Frame) -> list[FusionOutput]:
-        """A frame is due: it moves the ordering reference now; fused now or at flush()."""
+        """A frame is due: it moves the ordering reference and takes its contributions now;
+        fused now or at flush()."""
         if not fr.ahead:
             self._last_ego_stamp = fr.ego.stamp_ns
             self._order_ref = max(fr.ego.stamp_ns, self._order_ref or fr.ego.stamp_ns)
+        fr.group = self._select(fr.ego, fr.ahead)
         if self.p.deferred:
             self._ready.append(fr)
             return []
         return [self._compute(fr)]
 
     def _compute(self, fr: _Frame) -> FusionOutput:
-        ego = fr.ego
-        group = self._select(ego, fr.ahead)
+        ego, group = fr.ego, fr.group
         t0 = time.perf_counter()
         T_map_ego = ego.T_map_sensor
         T_ego = np.stack([inv_se3(T_map_ego) @ c.T_map_sensor for c in group])
