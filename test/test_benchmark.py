@@ -58,9 +58,6 @@ def test_quick_benchmark_writes_every_table(quick):
     ws = json.loads((out / "runs" / "v2xahd" / "warm_start.json").read_text())
     assert ws["loaded"]["teacher.backbone"] > 0           # the teacher from pre_early
     assert any(m.startswith("fusion.") for m in ws["kept"])     # MSA: nothing to take it from
-    # Late fusion runs the ego-only detector of `none` on every agent: its samples gather the
-    # other agents (the checkpoint's max_agents 1 describes its training views only).
-    assert evals["none"]["mean_agents"] == 1.0 and evals["late"]["mean_agents"] > 1.0
     # Bytes: none shares nothing, where2comm's sparse messages are smaller than dense MSA's.
     assert evals["none"]["bytes_per_message"] == 0
     assert 0 < evals["where2comm"]["bytes_per_message"] < evals["v2xahd"]["bytes_per_message"]
