@@ -47,6 +47,10 @@ from .evaluator import (
 log = logging.getLogger("v2x_ahd_eval")
 
 
+class EvalInputError(RuntimeError):
+    """A bag or checkpoint cannot be evaluated; the message names file, topic and stamp."""
+
+
 def sample_max_agents(cfg: Any, fusion_mode: str, override: int | None = None) -> int:
     """Agents an evaluation sample gathers (ego included): ``override``, else the checkpoint's
     ``data.max_agents``. A checkpoint trained on the ego alone (``max_agents`` 1, the none
@@ -64,10 +68,6 @@ def sample_max_agents(cfg: Any, fusion_mode: str, override: int | None = None) -
     if n == 1 and not get_strategy(fusion_mode).ego_only:
         return DataConfig().max_agents
     return n
-
-
-class EvalInputError(RuntimeError):
-    """A bag or checkpoint cannot be evaluated; the message names file, topic and stamp."""
 
 
 def make_frame(pred_boxes: np.ndarray, pred_scores: np.ndarray, gt_boxes: np.ndarray,
