@@ -68,6 +68,27 @@ def test_single_agent_is_its_own_feature_through_the_projections(msa):
     assert torch.allclose(out[0], ref, atol=1e-5)
 
 
+def test_msa_identity_init_starts_as_the_ego_alone_and_a_convex_mix_of_agents():
+    torch.manual_seed(0)
+    m = build_fusion(FusionConfig.of("msa", dim=24, heads=2, init="identity"), 24).eval()
+    ego, other = torch.randn(24, H, W), torch.randn(24, H, W)
+    alone = run(m, ego[None], torch.tensor([1]), torch.eye(4)[None])[0]
+    assert torch.allclose(alone, ego, atol=1e-5)        # a warm-started head reads its input
+    both = run(m, torch.stack([ego, other]), torch.tensor([2]), torch.eye(4).expand(2, 4, 4))[0]
+    # Each output channel lies between the two agents' values (per head, a softmax mix).
+    lo, hi = torch.minimum(ego, other), torch.maximum(ego, other)
+    assert bool(((both >= lo - 1e-5) & (both <= hi + 1e-5)).all())
+    assert not torch.allclose(both, ego, atol=1e-3)
+    # The default init is not an identity, and identity needs matching widths.
+    default = build_fusion(FusionConfig.of("msa", dim=24, heads=2), 24).eval()
+    assert not torch.allclose(run(default, ego[None], torch.tensor([1]), torch.eye(4)[None])[0],
+                              ego, atol=1e-2)
+    with pytest.raises(ConfigError, match="identity"):
+        build_fusion(FusionConfig.of("msa", dim=16, heads=2, init="identity"), 24)
+    with pytest.raises(ConfigError, match="init"):
+        FusionConfig.of("msa", init="zeros")
+
+
 def test_absent_and_out_of_view_agents_change_nothing(msa):
     ego_a, other, ego_b = torch.randn(3, 24, H, W).unbind(0)
     # Batch: sample 0 = ego_a + an agent 500 m away (no overlap), sample 1 = ego_b alone

@@ -28,11 +28,18 @@ from .base import FusionBase
 class MSAConfig:
     """Linear C->dim, ``heads``-head attention over the agents of each BEV cell, Linear dim->dim
     (paper Table 1: 384->256, 3 heads). ``head_dim`` 0 = round(dim/heads) (85 for the paper); the
-    concatenated heads (3 x 85 = 255) go back to ``dim`` through W_o."""
+    concatenated heads (3 x 85 = 255) go back to ``dim`` through W_o.
+
+    ``init``: "default" (PyTorch's Linear init) or "identity": neck, W_v, W_o and the output
+    Linear start as identities with zero bias (W_q, W_k as default), so the module starts as an
+    attention-weighted mean of the agents' features and a head warm-started from a single-agent
+    detector reads what it was trained on. Needs ``dim`` = the input channels = heads x head_dim.
+    """
 
     dim: int = 256
     heads: int = 3
     head_dim: int = 0
+    init: str = "default"
 
     def __post_init__(self) -> None:
         for name in ("dim", "heads"):
@@ -41,6 +48,8 @@ class MSAConfig:
                 raise ConfigError(f"{name}: must be positive, got {value!r}")
         if self.head_dim < 0:
             raise ConfigError(f"head_dim: must be >= 0 (0 = round(dim/heads)), got {self.head_dim}")
+        if self.init not in ("default", "identity"):
+            raise ConfigError(f"init: must be 'default' or 'identity', got {self.init!r}")
 
     @property
     def resolved_head_dim(self) -> int:
@@ -62,6 +71,15 @@ class MSAFusion(FusionBase):
         self.w_o = nn.Linear(inner, cfg.dim)
         self.proj = nn.Linear(cfg.dim, cfg.dim)
         self.scale = 1.0 / math.sqrt(self.head_dim)
+        if cfg.init == "identity":
+            if not in_channels == cfg.dim == inner:
+                raise ConfigError(
+                    f"fusion.init: 'identity' needs dim = input channels = heads x head_dim, "
+                    f"got input {in_channels}, dim {cfg.dim}, heads x head_dim {inner}")
+            with torch.no_grad():
+                for layer in (self.neck, self.w_v, self.w_o, self.proj):
+                    layer.weight.copy_(torch.eye(cfg.dim))
+                    layer.bias.zero_()
 
     def fuse(self, x: Tensor, mask: Tensor) -> Tensor:
         b, l, c, h, w = x.shape
