@@ -18,8 +18,8 @@ ITERS=$("$PY" -c "import json,sys; print(json.load(open(sys.argv[1]))['iteration
 INIT="train.init_from=[\"$BENCH/runs/pre_none/last.pt\",\"$BENCH/runs/pre_early/last.pt\"]"
 declare -A SETS=(
   [identity]="--set fusion.dim=96 --set fusion.init=identity"
-  [no_kd]="--set loss.lambda_kd=0 --set train.teacher_mode=off"
-  [identity_no_kd]="--set fusion.dim=96 --set fusion.init=identity --set loss.lambda_kd=0 --set train.teacher_mode=off"
+  [no_kd]="--set loss.lambda_kd=0 --set train.teacher_mode=\"off\""
+  [identity_no_kd]="--set fusion.dim=96 --set fusion.init=identity --set loss.lambda_kd=0 --set train.teacher_mode=\"off\""
 )
 mkdir -p "$OUT"
 train() {  # id

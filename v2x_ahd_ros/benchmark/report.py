@@ -50,6 +50,13 @@ def _large_recall(e: dict[str, Any]) -> str:
     return f"{sum(v['recall_0.5'] * v['gt'] for v in big) / n:.3f} ({n} GT)"
 
 
+def _latency_samples(results: dict[str, Any]) -> str:
+    first = next(iter(results.get("latency", {}).values()), None)
+    if not first or "mean_agents" not in first:
+        return ""
+    return f" ({first['samples']} samples, {first['mean_agents']:g} agents each on average)"
+
+
 def table3(results: dict[str, Any]) -> list[str]:
     rows = sorted((e for e in results["evals"] if "table3" in e["tables"]),
                   key=lambda e: float(e["id"].split(":")[1]))
@@ -160,6 +167,10 @@ def write_report(results: dict[str, Any], md_path: Path, json_path: Path,
              f"({'reused' if results['data']['reused'] else 'generated'}, "
              f"{results['data']['scenarios']}).", "",
              *_protocol(results), ""]
+    if not quick:
+        head += ["What these tables show, and the experiments behind each explanation: "
+                 "[results_discussion.md](results_discussion.md), written by hand about the "
+                 "run of the date above (a rerun rewrites these tables, not that page).", ""]
     body = ["## Table 2: methods x backbones (test split)", "",
             "AP in both sort modes (per_frame = the OpenCOOD default; global = sorted by score). "
             "Test-time parameters count only what runs at inference (early fusion: the teacher "
@@ -168,7 +179,8 @@ def write_report(results: dict[str, Any], md_path: Path, json_path: Path,
             "88 B per box each agent detects on its own sweep (what it shares), early: 16 B "
             "per point of an agent's cloud. CPU latency: one frame, every agent encoded "
             "+ fused, batch 1, one thread, median over the test samples with the methods taking "
-            "turns on each sample (wall ms, process CPU ms in brackets).", "",
+            f"turns on each sample{_latency_samples(results)} (wall ms, process CPU ms in "
+            "brackets).", "",
             *table2(results), "",
             "## Table 3: distillation temperature T (V2X-AHD, Spare Pillar)", "",
             *table3(results), "",

@@ -484,7 +484,8 @@ def measure_latency(items: Sequence[tuple[str, Path, str]], data: Path, n_sample
     import torch
 
     from ..data.dataset import collate
-    from ..data.view import iter_samples
+    from ..data.view import every_kth_frame, iter_samples
+    from ..eval.cli import sample_max_agents
     from ..model.checkpoint import load_checkpoint
 
     torch.set_num_threads(1)
@@ -493,10 +494,17 @@ def measure_latency(items: Sequence[tuple[str, Path, str]], data: Path, n_sample
         m, cfg, _ = load_checkpoint(ckpt)
         models[name] = (m.eval(), cfg, strategy)
     cfg0 = next(iter(models.values()))[1]
+    # One set of samples for every method, with as many agents as the most cooperative one
+    # gathers (the first model is often the ego-only one: its max_agents 1 would time every
+    # method on the ego alone); an ego-only strategy reads the ego of each.
+    agents = max(sample_max_agents(cfg, strategy) for _, cfg, strategy in models.values())
     bags = sorted(p for p in (data / "test").glob("*") if (p / "metadata.yaml").exists())
-    samples = list(itertools.islice(iter_samples([str(b) for b in bags], cfg0.grid,
-                                                 cfg0.data.comm_range, "first",
-                                                 cfg0.data.max_agents), n_samples))
+    # Spread over every test scenario (the first frames of one scenario hold fewer agents in
+    # range than the split does): every 5th frame, first vehicle as the ego, then n evenly.
+    pool = list(every_kth_frame(iter_samples([str(b) for b in bags], cfg0.grid,
+                                             cfg0.data.comm_range, "first", agents), 5))
+    pick = np.unique(np.linspace(0, len(pool) - 1, min(n_samples, len(pool))).round())
+    samples = [pool[int(i)] for i in pick] if pool else []
     wall: dict[str, list[float]] = {n: [] for n in models}
     cpu: dict[str, list[float]] = {n: [] for n in models}
     with torch.no_grad():
@@ -508,8 +516,10 @@ def measure_latency(items: Sequence[tuple[str, Path, str]], data: Path, n_sample
                     detect(m, batch, strategy)
                     wall[name].append((time.perf_counter() - t0) * 1e3)
                     cpu[name].append((time.process_time() - c0) * 1e3)
+    mean_agents = float(np.mean([len(s.agents) for s in samples])) if samples else 0.0
     return {n: {"wall_ms": round(float(np.median(wall[n])), 2),
-                "cpu_ms": round(float(np.median(cpu[n])), 2), "samples": len(samples)}
+                "cpu_ms": round(float(np.median(cpu[n])), 2), "samples": len(samples),
+                "mean_agents": round(mean_agents, 2)}
             for n in models}
 
 
