@@ -26,6 +26,21 @@ def test_paper_config_matches_table_1():
     assert (cfg.train.epochs, cfg.train.lr, cfg.train.lr_step_epochs) == (60, 1e-3, 20)
 
 
+def test_compact_v3_fine_tunes_compact_v2_whole():
+    """compact_v3 changes only how targets are assigned: every weight of the shipped
+    compact_v2 checkpoint it warm-starts from has its name and shape (none left random)."""
+    from v2x_ahd_ros.model.checkpoint import warm_start
+    from v2x_ahd_ros.model.detector import V2XAHD
+
+    v3 = load_config(ROOT / "config/compact_v3.yaml")
+    assert (v3.anchors.matching, v3.head.dir_target) == ("rotated", "anchor")
+    assert v3.train.init_from == ("checkpoints/compact_v2.pt",)
+    model = V2XAHD(v3)
+    report = warm_start(model, [ROOT / v3.train.init_from[0]])
+    assert report["kept"] == {}
+    assert sum(report["loaded"].values()) == len(model.state_dict())
+
+
 def test_compact_inherits_from_paper(tmp_path):
     compact = load_config(ROOT / "config/compact.yaml")
     paper = load_config(ROOT / "config/paper.yaml")
