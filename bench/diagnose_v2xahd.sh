@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Why V2X-AHD trails in the issue 9 benchmark (docs/results.md, "Why V2X-AHD trails"): the
-# benchmark's v2xahd run retrained with one factor changed at a time, same warm start, same 776
+# Why V2X-AHD trails in the issue 9 benchmark (docs/results_discussion.md, "Why V2X-AHD
+# trails"): the benchmark's v2xahd run retrained with one factor changed at a time, same warm start, same 776
 # iterations, same test evaluation (every 5th frame of the 12 test scenarios, protocol v2).
 #   identity        MSA at dim = the 96 input channels with its identity init (fusion.init), so
 #                   the head warm-starts whole instead of behind a random 96 -> 64 projection
