@@ -101,12 +101,22 @@ def fig6(results: dict[str, Any], path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
-    for e in results["evals"]:
-        if "table2" not in e["tables"]:
-            continue
-        marker = "o" if e["backbone"] == "spare_pillar" else "s"
-        ax.scatter(e["test_time_params"], e["ap"]["per_frame"]["0.5"], marker=marker)
-        ax.annotate(e["id"], (e["test_time_params"], e["ap"]["per_frame"]["0.5"]), fontsize=7)
+    rows = [e for e in results["evals"] if "table2" in e["tables"]]
+    aps = [e["ap"]["per_frame"]["0.5"] for e in rows] or [0.0]
+    gap = 0.035 * max(max(aps) - min(aps), 0.05)   # label spacing, in AP units
+    methods = list(dict.fromkeys(e["method"] for e in rows))
+    colour = {m: plt.get_cmap("tab10")(i % 10) for i, m in enumerate(methods)}
+    for backbone, marker in (("spare_pillar", "o"), ("point_pillar", "s")):
+        group = sorted((e for e in rows if e["backbone"] == backbone),
+                       key=lambda e: e["ap"]["per_frame"]["0.5"])
+        label_y = -1.0
+        for e in group:
+            x, y = e["test_time_params"], e["ap"]["per_frame"]["0.5"]
+            ax.scatter(x, y, marker=marker, color=colour[e["method"]])
+            # The marker says the backbone; labels of close APs are pushed apart upwards.
+            label_y = max(y, label_y + gap)
+            ax.annotate(e["method"], (x, y), xytext=(x * 1.06, label_y), fontsize=7,
+                        va="center")
     ax.set_xscale("log")
     ax.set_xlabel("test-time parameters")
     ax.set_ylabel("AP@0.5 (per_frame)")
