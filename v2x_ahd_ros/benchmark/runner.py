@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .plan import PRETRAIN_FACTOR, EvalRun, Plan, TrainRun
+from .plan import CONDITIONS, PRETRAIN_FACTOR, EvalRun, Plan, TrainRun
 
 log = logging.getLogger("v2x_ahd_benchmark")
 
@@ -484,7 +484,6 @@ def measure_latency(items: Sequence[tuple[str, Path, str]], data: Path, n_sample
     import torch
 
     from ..data.dataset import collate
-    from ..data.view import every_kth_frame, iter_samples
     from ..eval.cli import sample_max_agents
     from ..model.checkpoint import load_checkpoint
 
@@ -498,11 +497,11 @@ def measure_latency(items: Sequence[tuple[str, Path, str]], data: Path, n_sample
     # gathers (the first model is often the ego-only one: its max_agents 1 would time every
     # method on the ego alone); an ego-only strategy reads the ego of each.
     agents = max(sample_max_agents(cfg, strategy) for _, cfg, strategy in models.values())
-    bags = sorted(p for p in (data / "test").glob("*") if (p / "metadata.yaml").exists())
     # Spread over every test scenario (the first frames of one scenario hold fewer agents in
-    # range than the split does): every 5th frame, first vehicle as the ego, then n evenly.
-    pool = list(every_kth_frame(iter_samples([str(b) for b in bags], cfg0.grid,
-                                             cfg0.data.comm_range, "first", agents), 5))
+    # range than the split does): every 5th clean frame, first vehicle as the ego, then n
+    # evenly.
+    pool = list(eval_samples(test_bags(data), cfg0, CONDITIONS[0], "first", None, 5,
+                             max_agents=agents))
     pick = np.unique(np.linspace(0, len(pool) - 1, min(n_samples, len(pool))).round())
     samples = [pool[int(i)] for i in pick] if pool else []
     wall: dict[str, list[float]] = {n: [] for n in models}
