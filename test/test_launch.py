@@ -290,12 +290,15 @@ def test_launch_cli_real_nodes_sigint_exit_0(tiny_bag_and_ckpt: tuple[Path, Path
     assert "[launch] ready: 3 nodes" in text, text
     proc.send_signal(signal.SIGINT)
     try:
+        # The launcher's own escalation (grace 10 s, SIGTERM, SIGKILL) ends well inside this.
         rc = proc.wait(timeout=40)
+    except subprocess.TimeoutExpired:
+        rc = None
     finally:
         proc.kill()
     pump.join(timeout=5)
     text = "\n".join(lines)
-    assert rc == 0, text
+    assert rc == 0, f"launcher exit {rc} (None: still running 40 s after SIGINT):\n{text}"
     assert "[launch] exit codes: encoder cav_0=0, encoder rsu_0=0, fusion cav_0=0" in text, text
 
 

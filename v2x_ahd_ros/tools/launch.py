@@ -47,6 +47,7 @@ from typing import Any
 
 from v2x_ahd_ros.strategy import available_strategies, get_strategy
 from v2x_ahd_ros.tools import configure_ros_environment, repo_root, ros_environment
+from v2x_ahd_ros.tools.stop_request import StopRequest
 
 __all__ = ["CLEAN_EXIT_CODES", "HOUSEKEEPING_TOPICS", "Launcher", "NodeDied", "NodeSpec",
            "node_specs_for_bag",
@@ -538,9 +539,7 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, RuntimeError) as e:      # KeyFileError is a ValueError
         print(f"v2x-ahd-launch: {e}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopRequest().install()     # not threading.Event: see stop_request.py
     launcher = Launcher(specs, domain_id=args.domain_id, grace=args.grace)
     try:
         launcher.start()

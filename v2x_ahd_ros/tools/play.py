@@ -39,6 +39,7 @@ from typing import Any
 
 from v2x_ahd_ros.convert.stamps import NS_PER_S, ns_to_stamp, set_stamp, stamp_to_ns
 from v2x_ahd_ros.tools import configure_ros_environment
+from v2x_ahd_ros.tools.stop_request import StopRequest
 
 __all__ = ["BagMessages", "PlayStats", "Player", "header_stamp_ns", "message_class",
            "qos_for_topic", "main"]
@@ -208,7 +209,9 @@ class Player:
                 raise ValueError(f"{self.bag.path}: topics not in the bag: {unknown}; "
                                  f"the bag has {sorted(self.bag.topics)}")
         self.topics = sorted(self.bag.topics) if topics is None else topics
-        self.stop_event = threading.Event()
+        # Set by player.stop(), also from a signal handler: not a threading.Event (its set()
+        # can deadlock the main thread waiting in it; see stop_request.py).
+        self.stop_event = StopRequest()
         self.publishers: dict[str, Any] = {}
         self._lossy: set[str] = set()
         from rclpy.qos import ReliabilityPolicy

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import sys
 import threading
 import time
@@ -33,6 +32,7 @@ from typing import Any
 
 from v2x_ahd_ros.convert.stamps import NS_PER_S
 from v2x_ahd_ros.tools import configure_ros_environment
+from v2x_ahd_ros.tools.stop_request import StopRequest
 
 __all__ = ["DEFAULT_EXCLUDE", "Recorder", "ensure_msgtype", "main", "offered_qos",
            "qos_matching_publishers"]
@@ -297,9 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopRequest().install()     # not threading.Event: see stop_request.py
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("v2x_ahd_recorder")
     executor = SingleThreadedExecutor()

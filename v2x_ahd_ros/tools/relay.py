@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import heapq
 import random
-import signal
 import sys
 import threading
 import time
@@ -25,6 +24,7 @@ from collections import Counter
 from typing import Any
 
 from v2x_ahd_ros.tools import configure_ros_environment
+from v2x_ahd_ros.tools.stop_request import StopRequest
 
 __all__ = ["Relay", "main"]
 
@@ -118,9 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopRequest().install()     # not threading.Event: see stop_request.py
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("v2x_ahd_relay")
     ex = SingleThreadedExecutor()
