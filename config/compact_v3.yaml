@@ -18,7 +18,9 @@ head:
 train:
   init_from: [checkpoints/compact_v2.pt]   # path from the repository root
   lr: 5.0e-4            # a fine-tune of compact_v2's weights, not a start from scratch
-  epochs: 4
-  lr_step_epochs: 3
+  # Two epochs (~4,750 iterations, ~2.3 h on 2 CPU cores): one at 5e-4, one at 5e-5. It fits one
+  # session; a first 4-epoch attempt lost its resume state with the machine after 0.92 epoch.
+  epochs: 2
+  lr_step_epochs: 1
   val_every: 1
   val_max_samples: 200
