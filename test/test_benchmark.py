@@ -325,3 +325,25 @@ def test_eval_sample_agents_follow_the_mode_not_an_ego_only_checkpoint():
     assert sample_max_agents(solo, "late", 2) == 2
     with pytest.raises(EvalInputError, match="--max-agents 0"):
         sample_max_agents(solo, "late", 0)
+
+
+def test_set_reaches_every_training_run_and_is_fixed_by_the_plan(tmp_path, capsys):
+    """--set KEY=VALUE: every run of the plan trains with it (under each run's own overrides);
+    plan.json fixes it for the resumed calls; a key the config does not know stops the call
+    before any data or training, naming the key."""
+    from v2x_ahd_ros.benchmark.cli import _planned_iters
+
+    common = {"anchors.matching": "rotated", "loss.kd_temperature": 3.0}
+    plan = build_plan(common=common)
+    assert all(r.overrides["anchors.matching"] == "rotated" for r in plan.trains.values())
+    assert plan.trains["v2xahd_T1"].overrides["loss.kd_temperature"] == 1.0   # the row's own
+    assert plan.trains["v2xahd"].overrides["loss.kd_temperature"] == 3.0
+    assert "anchors.matching" not in build_plan().trains["v2xahd"].overrides
+    assert _planned_iters(tmp_path, 50, True, {"head.dir_target": "anchor"}) == 50
+    assert _planned_iters(tmp_path, 50, False, {"head.dir_target": "anchor"}) == 50
+    with pytest.raises(ValueError, match="dir_target"):
+        _planned_iters(tmp_path, 50, False, {})
+    out = tmp_path / "o"
+    rc = bench_main(["--out", str(out), "--iters", "2", "--set", "anchors.no_such_key=1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "no_such_key" in err and not (out / "data").exists()

@@ -606,6 +606,17 @@ def config_from_dict(values: dict[str, Any]) -> Config:
     return _build(Config, values, "")
 
 
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """``--set dotted.key=value`` items (the CLIs' config overrides); values read as YAML."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected dotted.key=value")
+        k, v = item.split("=", 1)
+        out[k.strip()] = yaml.safe_load(v)
+    return out
+
+
 def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Config:
     """Load a YAML config (with ``base:`` inheritance) and optional dotted-key overrides."""
     data = _read_yaml(Path(path))

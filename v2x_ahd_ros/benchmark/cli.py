@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ..config import ConfigError, load_config, parse_set
 from .plan import PRETRAIN_FACTOR, build_plan
 from .runner import (
     count_eval_samples,
@@ -81,6 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="only time N iterations of every Table 2 config, --jobs side by side")
     p.add_argument("--schedule", action="store_true",
                    help="print the 8-hour schedule from OUT/measure.json and exit")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override for every training run, e.g. anchors.matching=rotated "
+                        "(repeatable; fixed in OUT/plan.json by the first full call)")
     return p
 
 
@@ -89,7 +93,7 @@ def measure(args: argparse.Namespace, data: Path) -> dict[str, Any]:
     full run trains), then one evaluation per strategy on a few test samples. Wall seconds per
     iteration of the training loop (each under the others' load), start-up per run, CPU
     seconds, and wall seconds per evaluated sample."""
-    plan = build_plan(quick=args.quick)
+    plan = build_plan(quick=args.quick, common=parse_set(args.set))
     out = args.out / "measure"
     # One run per distinct config (the others cost what their base costs), from scratch: the
     # cost of an iteration does not depend on the starting weights.
@@ -171,17 +175,25 @@ def schedule(measured: dict[str, Any], n_eval_samples: int, budget_s: float,
     return iters, "\n".join(lines)
 
 
-def _planned_iters(out: Path, iters: int, forced: bool) -> int:
-    """The iterations per run fixed by the first full call under OUT (plan.json), so that a
-    resumed benchmark trains every run alike even if the schedule's inputs moved."""
+def _planned_iters(out: Path, iters: int, forced: bool,
+                   common: dict[str, Any] | None = None) -> int:
+    """The iterations per run (and the --set overrides) fixed by the first full call under OUT
+    (plan.json), so that a resumed benchmark trains every run alike even if the schedule's
+    inputs moved."""
     path = out / "plan.json"
+    common = dict(common or {})
     if path.exists():
-        had = int(json.loads(path.read_text())["iterations_per_run"])
+        planned = json.loads(path.read_text())
+        had = int(planned["iterations_per_run"])
         if forced and had != iters:
             raise ValueError(f"{out} was planned with {had} iterations per run (plan.json); "
                              f"--iters {iters} would train its runs unlike each other")
+        had_set = planned.get("set", {})
+        if had_set != common:
+            raise ValueError(f"{out} was planned with --set {had_set} (plan.json), this call "
+                             f"has {common}: its runs would be trained unlike each other")
         return had
-    path.write_text(json.dumps({"iterations_per_run": iters}, indent=1))
+    path.write_text(json.dumps({"iterations_per_run": iters, "set": common}, indent=1))
     return iters
 
 
@@ -201,6 +213,13 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     deadline = None if args.time_budget is None else time.monotonic() + 60 * args.time_budget
     started = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    try:    # a bad --set names itself now, not in the log of a training run hours later
+        common = parse_set(args.set)
+        for run in build_plan(quick=args.quick, paper=args.paper, common=common).trains.values():
+            load_config(run.config, run.overrides)
+    except ConfigError as exc:
+        print(f"v2x-ahd-benchmark: --set: {exc}", file=sys.stderr)
+        return 2
     args.out.mkdir(parents=True, exist_ok=True)
     data = args.data or args.out / "data"
     max_frames = args.max_frames or (3 if args.quick else None)
@@ -240,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
               "(run --measure N first)", file=sys.stderr)
         return 2
     try:
-        iters = iters if args.quick else _planned_iters(args.out, iters, bool(args.iters))
+        iters = iters if args.quick else _planned_iters(args.out, iters, bool(args.iters), common)
     except ValueError as exc:
         print(f"v2x-ahd-benchmark: {exc}", file=sys.stderr)
         return 2
@@ -250,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
 
         device = "cuda" if torch.cuda.is_available() else "cpu"
     paper = args.paper or (device == "cuda" and not args.quick)
-    plan = build_plan(quick=args.quick, paper=paper)
+    plan = build_plan(quick=args.quick, paper=paper, common=common)
     # --max-iters ends every run; the epoch count only has to be large enough (quick: a run's
     # 2 iterations are one epoch of the tiny split, so a warm-start source needs
     # PRETRAIN_FACTOR epochs).
@@ -276,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "command": "v2x-ahd-benchmark " + " ".join(argv if argv is not None else sys.argv[1:]),
         "iterations_per_run": iters, "max_frames": max_frames, "frame_stride": stride,
-        "protocol": args.protocol, "jobs": args.jobs, "paper_config": paper,
+        "protocol": args.protocol, "jobs": args.jobs, "paper_config": paper, "set": common,
         "eval_samples": n_eval, "wall_s": wall, "legs": legs,
         "total_wall_s": round(sum(leg["wall_s"] for leg in legs), 1),
         "schedule": sched_text, "measured": measured if not args.quick else None})

@@ -129,13 +129,18 @@ def _teacher_of(config: str, extra: dict[str, Any] | None) -> str | None:
     return None if cfg.train.teacher_mode == "off" else cfg.teacher.backbone
 
 
-def build_plan(quick: bool = False, paper: bool = False) -> Plan:
+def build_plan(quick: bool = False, paper: bool = False,
+               common: dict[str, Any] | None = None) -> Plan:
+    """``common``: dotted config overrides for every training run (``v2x-ahd-benchmark --set``),
+    applied over the quick / paper settings and under each run's own (a temperature row keeps
+    its temperature)."""
     trains: dict[str, TrainRun] = {}
     evals: list[EvalRun] = []
     backbones = {"spare_pillar": ""} if quick else BACKBONES
+    common = dict(common or {})
 
     def overrides(path: str, extra: dict[str, Any] | None) -> dict[str, Any]:
-        over = dict(extra or {})
+        over = {**common, **(extra or {})}
         if quick:
             return {**QUICK_SET, **QUICK_FUSION.get(_fusion_method(path), {}), **over}
         if paper:

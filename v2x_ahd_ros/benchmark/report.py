@@ -176,6 +176,9 @@ def write_report(results: dict[str, Any], md_path: Path, json_path: Path,
              f"Data: `{results['data']['command']}` "
              f"({'reused' if results['data']['reused'] else 'generated'}, "
              f"{results['data']['scenarios']}).", "",
+             *(["Config overrides of every training run (`--set`): "
+                + ", ".join(f"`{k}={v}`" for k, v in results["set"].items()) + ".", ""]
+               if results.get("set") else []),
              *_protocol(results), ""]
     if not quick:
         head += ["What these tables show, and the experiments behind each explanation: "

@@ -15,21 +15,10 @@ import sys
 from pathlib import Path
 
 import torch
-import yaml
 
-from ..config import ConfigError, load_config
+from ..config import ConfigError, load_config, parse_set
 
 log = logging.getLogger("v2x_ahd_ros.train")
-
-
-def parse_set(items: list[str]) -> dict[str, object]:
-    out: dict[str, object] = {}
-    for item in items:
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected dotted.key=value")
-        k, v = item.split("=", 1)
-        out[k.strip()] = yaml.safe_load(v)
-    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
