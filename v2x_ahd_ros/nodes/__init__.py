@@ -209,6 +209,14 @@ class ManagedNode(LifecycleNode):
         self._made = []
         self.configured = False
 
+    def destroy_node(self) -> None:
+        """Release first: a subclass's worker thread polls the node's clock and publishes, so
+        it is stopped before rclpy destroys the clock and publishers under it (run_node
+        destroys the node without a shutdown transition)."""
+        self.active = False
+        self.release()
+        super().destroy_node()
+
     def publisher(self, msg_type: type, topic: str, qos: Any) -> Any:
         pub = self.create_lifecycle_publisher(msg_type, topic, qos)
         self._made.append(("pub", pub))
@@ -341,6 +349,8 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
     # A node that hangs on shutdown gets SIGUSR1 from the launcher before SIGKILL: the
     # tracebacks of all its threads then show in its log, where it hung.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
+    # A crash in C (rcl, the middleware, torch) prints every thread's Python stack to the log.
+    faulthandler.enable(all_threads=True)
     rclpy.init(args=args)
     node = None
     code = 0
