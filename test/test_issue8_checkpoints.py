@@ -1,7 +1,8 @@
-"""The retrained checkpoint of issue 8 (`checkpoints/compact_v2.pt`): it loads with the model of
-`config/compact_v2.yaml`, matches its model card, stays small, and still detects on a scene of
+"""The retrained checkpoints of issue 8 (`checkpoints/compact_v2.pt`, and `compact_v3.pt`, its
+fine-tune with rotated matching and the anchor-relative direction target): each loads with the
+model of its config, matches its model card, stays small, and still detects on a scene of
 generator 2 made here from a test-split seed (never trained on): regression floors well below
-what it measured there when it was committed (see the card)."""
+what it measured there when it was committed (see the cards)."""
 
 from __future__ import annotations
 
@@ -19,22 +20,26 @@ from v2x_ahd_ros.sim.cli import run_one
 from v2x_ahd_ros.sim.recipes import split_configs
 
 ROOT = Path(__file__).resolve().parents[1]
-CKPT = ROOT / "checkpoints" / "compact_v2.pt"
-CARD = ROOT / "checkpoints" / "MODEL_CARD_compact_v2.md"
 N_FRAMES = 4
 
-# Measured on this scene when the checkpoint was committed (the card's "regression scene"):
-# AP@0.5 per_frame, protocol v2, intermediate 0.8201, ego alone 0.8233. On these 4 frames the
-# fusion does not help (on the validation split it does, 12 of 12 scenarios: the card), so the
-# test holds it to "no worse than alone" only. The floors leave room for float differences
-# across machines, not for a broken model or a fusion that hurts.
-FLOOR_AP50 = 0.72
+# name -> AP@0.5 floor (per_frame, protocol v2) on the regression scene. Measured there when each
+# checkpoint was committed (its card's "regression scene"): compact_v2 intermediate 0.8201, ego
+# alone 0.8233; compact_v3 intermediate 0.8570, ego alone 0.8540. On these 4 frames the fusion
+# hardly moves AP (on the validation split it helps: the cards), so the test holds it to "no
+# worse than alone" only. The floors leave room for float differences across machines, not for
+# a broken model or a fusion that hurts.
+FLOORS = {"compact_v2": 0.72, "compact_v3": 0.75}
 MAX_LOSS_TO_EGO_ALONE = 0.05
 
 
+@pytest.fixture(scope="module", params=sorted(FLOORS))
+def name(request) -> str:
+    return request.param
+
+
 @pytest.fixture(scope="module")
-def shipped():
-    return load_checkpoint(CKPT)
+def shipped(name: str):
+    return load_checkpoint(ROOT / "checkpoints" / f"{name}.pt")
 
 
 @pytest.fixture(scope="module")
@@ -46,10 +51,10 @@ def scene(tmp_path_factory) -> Path:
     return out
 
 
-def test_checkpoint_is_small_and_has_the_compact_v2_model(shipped) -> None:
-    assert CKPT.stat().st_size <= 30 * 2**20
+def test_checkpoint_is_small_and_has_its_config_model(name: str, shipped) -> None:
+    assert (ROOT / "checkpoints" / f"{name}.pt").stat().st_size <= 30 * 2**20
     model, cfg, info = shipped
-    want = load_config(ROOT / "config" / "compact_v2.yaml").to_dict()
+    want = load_config(ROOT / "config" / f"{name}.yaml").to_dict()
     stored = cfg.to_dict()
     for section in want:
         if section != "train":            # the run may override schedule knobs, not the model
@@ -60,9 +65,9 @@ def test_checkpoint_is_small_and_has_the_compact_v2_model(shipped) -> None:
     assert info["envelopes"] is not None, "the fusion node's plausibility checks need them"
 
 
-def test_model_card_names_this_checkpoint(shipped) -> None:
+def test_model_card_names_this_checkpoint(name: str, shipped) -> None:
     _, _, info = shipped
-    card = CARD.read_text()
+    card = (ROOT / "checkpoints" / f"MODEL_CARD_{name}.md").read_text()
     ids = re.findall(r"model id `([0-9a-f]{12})`", card)
     assert ids == [info["model_id"]], f"card names {ids}, checkpoint is {info['model_id']}"
     for needed in ("v2x-ahd-train", "bench_targets.py", "bench_real.py", "bench_latency.py",
@@ -70,15 +75,16 @@ def test_model_card_names_this_checkpoint(shipped) -> None:
         assert needed in card, needed
 
 
-def test_detects_on_a_held_out_v2_scene_and_fusion_does_not_hurt(scene: Path) -> None:
+def test_detects_on_a_held_out_v2_scene_and_fusion_does_not_hurt(name: str, scene: Path) -> None:
+    ckpt = ROOT / "checkpoints" / f"{name}.pt"
     rng = PROTOCOLS["v2"].eval_range
-    coop = evaluate(checkpoint_frames(CKPT, [scene], rng, "intermediate", protocol="v2"),
+    coop = evaluate(checkpoint_frames(ckpt, [scene], rng, "intermediate", protocol="v2"),
                     protocol="v2")
-    alone = evaluate(checkpoint_frames(CKPT, [scene], rng, "none", protocol="v2"),
+    alone = evaluate(checkpoint_frames(ckpt, [scene], rng, "none", protocol="v2"),
                      protocol="v2")
     assert coop.n_gt == alone.n_gt > 50
-    print(f"v2 scene: intermediate AP@0.5 {coop.ap(0.5):.4f}, none {alone.ap(0.5):.4f}, "
+    print(f"{name} v2 scene: intermediate AP@0.5 {coop.ap(0.5):.4f}, none {alone.ap(0.5):.4f}, "
           f"on ego {coop.n_on_ego}/{alone.n_on_ego}")
-    assert min(coop.ap(0.5), alone.ap(0.5)) >= FLOOR_AP50
+    assert min(coop.ap(0.5), alone.ap(0.5)) >= FLOORS[name]
     assert coop.ap(0.5) >= alone.ap(0.5) - MAX_LOSS_TO_EGO_ALONE
     assert coop.n_on_ego == alone.n_on_ego == 0          # never a box on the ego's own car
