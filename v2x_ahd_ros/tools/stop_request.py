@@ -2,11 +2,11 @@
 
 ``threading.Event.set()`` takes the Event's lock. A Python signal handler runs in the main thread
 between two bytecodes, possibly while that same thread is inside ``Event.wait()`` and holds that
-lock; ``set()`` then blocks forever (test_stop_request.py provokes it: with an Event the waiting
-process never exits). The window is a few bytecodes per poll, so it bites once in many runs: the
-likely cause of the launcher still running 40 s after SIGINT in one CI run. This flag is a plain
-attribute, so setting it takes no lock, and :meth:`StopRequest.wait` polls with ``time.sleep``,
-which a signal interrupts.
+lock; ``set()`` then blocks forever (test_stop_request.py provokes it: with an Event in its
+place, its check failed 3 runs of 3). The window is a few bytecodes per poll, so it bites once
+in many runs: the likely cause of the launcher still running 40 s after SIGINT in one CI run.
+This flag is a plain attribute, so setting it takes no lock, and :meth:`StopRequest.wait` polls
+with ``time.sleep``, which a signal interrupts.
 """
 
 from __future__ import annotations
