@@ -394,12 +394,20 @@ def test_a_restarted_encoder_is_accepted_at_once(rig):
     n_replayed = drops(rig, "replayed")
     old_seq = rig.feat[-1].sequence
     assert rig.enc.stop() == 0
+    # The old encoder's endpoints leave the graph with it (a clean stop), so the matches below
+    # are the new one's: the one cloud sent is not lost to a subscription not yet discovered
+    # (a fixed 1 s wait lost it in about 1 run of 4 on 2 busy cores).
+    rig.probe.spin_until(lambda: rig.pub_cloud.get_subscription_count() == 0, 30,
+                         "the old encoder leaving the graph")
     params = yaml.safe_load(rig.enc.params_file.read_text())["/**/encoder_node"]
     rig.enc = NodeProcess("encoder", params["ros__parameters"], rig.enc_env, rig.tmp,
                           namespace="/cav_1")
     rig.procs = (rig.enc, rig.fus)
     rig.probe.spin_until(lambda: "ready" in rig.enc.log(), 90, "encoder restarted", rig.procs)
-    rig.probe.spin_for(1.0)                               # discovery of the new publisher
+    rig.probe.spin_until(lambda: rig.pub_cloud.get_subscription_count() > 0
+                         and rig.pub_pose.get_subscription_count() > 0, 30,
+                         "the new encoder's subscriptions matched", rig.procs)
+    rig.probe.spin_for(0.5)
     t = now_stamp()
     f = real_cav1(rig, t)
     assert f.sequence > old_seq
