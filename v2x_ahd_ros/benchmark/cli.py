@@ -88,12 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def measure(args: argparse.Namespace, data: Path) -> dict[str, Any]:
+def measure(args: argparse.Namespace, data: Path, common: dict[str, Any]) -> dict[str, Any]:
     """N training iterations of each distinct config, ``--jobs`` of them side by side (as the
     full run trains), then one evaluation per strategy on a few test samples. Wall seconds per
     iteration of the training loop (each under the others' load), start-up per run, CPU
     seconds, and wall seconds per evaluated sample."""
-    plan = build_plan(quick=args.quick, common=parse_set(args.set))
+    plan = build_plan(quick=args.quick, common=common)
     out = args.out / "measure"
     # One run per distinct config (the others cost what their base costs), from scratch: the
     # cost of an iteration does not depend on the starting weights.
@@ -247,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
         print(text)
         return 0
     if args.measure:
-        measure(args, data)
+        measure(args, data, common)
         return 0
     sched_iters, sched_text = None, ""
     if measured_path.exists() and not args.quick:
