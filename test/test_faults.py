@@ -6,7 +6,7 @@ link can be delayed, and clouds can be sent through a lossy best-effort relay. T
 plays 10 Hz sweeps. Faults:
 
 * an encoder killed (SIGKILL) and restarted: fusion degrades to the agents left and fuses the
-  restarted one again within one frame of its first feature;
+  restarted one again within one frame of its first feature that reaches it in time;
 * 300 ms of extra link delay: frames keep coming at the ego's pace without the late agent,
   whose late features are counted (stale), and it is fused again once the delay is gone;
 * 20 % loss on the best-effort cloud topics: every ego sweep that arrives gives one frame,
@@ -47,6 +47,7 @@ from v2x_ahd_ros.runtime.testing import make_random_checkpoint, toy_frame
 REPO = Path(__file__).resolve().parents[1]
 AGENTS = ("cav_0", "cav_1", "rsu_0")
 STEP = 100_000_000
+WAIT_S = 0.25         # the fusion node's window for the other agents after the ego's feature
 
 
 class Rig:
@@ -66,7 +67,7 @@ class Rig:
                        "warn_period_s": 5.0, "max_queued_clouds": 8}   # small clouds: queue
         self.enc = {a: self._encoder(a) for a in AGENTS}
         self.fusion = NodeProcess("fusion", {**self.common, "ego_id": "cav_0",
-                                             "agents": list(AGENTS), "wait_s": 0.25,
+                                             "agents": list(AGENTS), "wait_s": WAIT_S,
                                              "max_age_s": 0.15, "ego_sensor_height": 1.8,
                                              # These tests count one frame per ego sweep: a
                                              # fusion slower than 10 Hz on a loaded CPU lags
@@ -81,6 +82,14 @@ class Rig:
         self.fused = self.probe.collect(UInt32, "/cav_0/fusion_node/agents_fused",
                                         reliable_qos(100))
         self.f1 = self.probe.collect(CooperativeFeature, "/cav_1/feature_tx", reliable_qos(100))
+        # When each sweep was sent and when cav_1's feature of it left the relay (the fusion
+        # node's input), both on this process's monotonic clock.
+        self.t_sent: dict[int, float] = {}
+        self.t_relayed: dict[int, float] = {}
+        self.probe.node.create_subscription(
+            CooperativeFeature, "/cav_1/feature",
+            lambda m: self.t_relayed.setdefault(_ns(m.header.stamp), time.monotonic()),
+            reliable_qos(100))
         self.pub_pose = {a: self.probe.node.create_publisher(PoseStamped, f"/{a}/pose",
                                                              reliable_qos(50)) for a in AGENTS}
         self.pub_cloud = {a: self.probe.node.create_publisher(
@@ -155,6 +164,7 @@ class Rig:
             for a in AGENTS:
                 clouds[a].publish(cloud_msg(self.frame.clouds[a], self.stamp, f"{a}/lidar"))
             stamps.append(self.stamp)
+            self.t_sent[self.stamp] = time.monotonic()
             self.probe.spin_for(max(0.0, 0.1 - (time.monotonic() - t)))
         return stamps
 
@@ -208,7 +218,13 @@ class Rig:
 def rig(tmp_path_factory):
     r = Rig(tmp_path_factory.mktemp("faults"))
     try:
+        # Running in full before any fault: three frames in a row with every agent (the first
+        # sweeps after start-up may come late while the processes settle).
         r.wait_for(r.step(10)[-1], 30)
+        for _ in range(6):
+            if list(r.by_stamp().values())[-3:] == [3, 3, 3]:
+                break
+            r.wait_for(r.step(5)[-1])
         assert list(r.by_stamp().values())[-3:] == [3, 3, 3], (
             r.by_stamp(), {h: r.values(h) for h in (*AGENTS, "cav_0/fusion")})
     except BaseException:
@@ -221,6 +237,10 @@ def rig(tmp_path_factory):
 
 def _n(v: dict[str, str], key: str) -> int:
     return int(v.get(key, "0"))
+
+
+def _ns(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
 def test_encoder_killed_and_restarted(rig: Rig) -> None:
@@ -243,25 +263,34 @@ def test_encoder_killed_and_restarted(rig: Rig) -> None:
         assert time.monotonic() < deadline, rig.enc["cav_1"].log()[-2000:]
         assert rig.enc["cav_1"].alive(), rig.enc["cav_1"].log()[-2000:]
         rig.step(1)
-    back = rig.f1[n_f1].header.stamp
-    first = back.sec * 1_000_000_000 + back.nanosec
+    first = _ns(rig.f1[n_f1].header.stamp)
     last = rig.step(14)[-1]
     rig.wait_for(last, 15.0)          # the restart's start-up load may have delayed everyone
     fused = rig.by_stamp()
     later = sorted(s for s in fused if s >= first)
+    # How late cav_1's feature reached the fusion node's input after its sweep was sent: one
+    # that came later than the fusion window (wait_s) cannot be fused and is counted stale.
+    late = {s: rig.t_relayed.get(s, float("inf")) - rig.t_sent[s] for s in later}
     print(f"fault kill/restart: agents fused while cav_1 dead {[fused.get(s) for s in dead]}, "
-          f"from its first feature on {[fused[s] for s in later]}")
-    # Back within one frame of its return. (The start-up load of the new process makes the
-    # other encoders fall behind and catch up on their queued sweeps; the fusion node keeps
-    # the restarted agent's contributions until the ego's frames reach them, buffer_per_agent.)
+          f"from its first feature on {[fused[s] for s in later]}, its features reached the "
+          f"fusion node after (s) {[round(late[s], 3) for s in later]}")
+    # Fused from its first feature that reached the fusion node in time, and from then on: the
+    # restarted agent is believed at once (no lock-out of a new publisher, its sequence or
+    # pose history). A freshly started process and its discovery by the relay may make its
+    # first features late on a loaded CPU; those are not the fusion node's to fuse.
+    timely = [s for s in later if late[s] < WAIT_S]
+    assert timely, ({s: fused[s] for s in later}, late)
+    in_time = later.index(timely[0])
     back_in = next((i for i, s in enumerate(later) if fused[s] == 3), None)
-    print(f"fault kill/restart: cav_1 fused again {back_in} frames after its first feature")
-    assert back_in is not None and back_in <= 1, (
-        {s: fused[s] for s in later}, first, max(fused), len(rig.dets), len(rig.fused),
-        rig.values("cav_0"), rig.values("cav_0/fusion"))
+    print(f"fault kill/restart: cav_1's first feature in time {in_time} frames after its first "
+          f"one, fused again {back_in} frames after its first one")
+    # (one frame of slack: a fusion node busy with the previous frame may take the feature just
+    # after the window's timer fired)
+    assert back_in is not None and back_in <= in_time + 1, (
+        {s: fused[s] for s in later}, late, rig.values("cav_0"), rig.values("cav_0/fusion"))
     # and stays fused (a freshly started process may still be slow on one sweep, then stale)
-    assert sum(fused[s] == 3 for s in later[back_in + 1:back_in + 4]) >= 2, {
-        s: fused[s] for s in later}
+    assert sum(fused[s] == 3 for s in later[back_in + 1:back_in + 4]) >= 2, (
+        {s: fused[s] for s in later}, late)
 
 
 def test_link_delay_300ms(rig: Rig) -> None:
