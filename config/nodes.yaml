@@ -75,7 +75,7 @@
     out_qos_depth: 5
     # larger clouds are subsampled deterministically to this many (from the raw buffer, before
     # conversion) [1..1e+07; changeable at run time]
-    max_points: 200000
+    max_points: 300000
     # clouds with more data bytes are refused unread (cloud_too_large; 0: no limit)
     # [0..4.61169e+18]
     max_cloud_bytes: 64000000

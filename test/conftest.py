@@ -21,3 +21,24 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(prev)
+
+
+_LEGACY: dict[int, object] = {}
+
+
+def legacy_demo_bag(n_frames: int):
+    """The generator-1 demo scenario (``sim.recipes.LEGACY_DEMO``, its first ``n_frames``),
+    written once per test session: the importer tests' source scene (vehicles only, a roadside
+    unit 4.9 m high)."""
+    import dataclasses
+    import tempfile
+    from pathlib import Path
+
+    from v2x_ahd_ros.sim.cli import run_one
+    from v2x_ahd_ros.sim.recipes import LEGACY_DEMO
+
+    if n_frames not in _LEGACY:
+        out = Path(tempfile.mkdtemp(prefix="legacy_demo_")) / "legacy_demo"
+        run_one(out.name, dataclasses.replace(LEGACY_DEMO, n_frames=n_frames), out)
+        _LEGACY[n_frames] = out
+    return _LEGACY[n_frames]

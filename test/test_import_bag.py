@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import legacy_demo_bag
 
 from v2x_ahd_ros.bag.reader import BagReader
 from v2x_ahd_ros.convert.detections import boxes_to_rosbags_msg
@@ -25,7 +26,6 @@ from v2x_ahd_ros.msgs import get_typestore
 ROOT = Path(__file__).resolve().parents[1]
 DATA = next((p for p in (ROOT.parent / "shared" / "data", ROOT.parents[1] / "shared" / "data")
              if p.is_dir()), ROOT.parent / "shared" / "data")
-SAMPLE = ROOT / "bags" / "sample_test_000"
 MS = 1_000_000
 
 T_BASE_VELO = se3([1.2, 0.0, 1.6])                    # lidar on the roof, 1.2 m ahead
@@ -70,7 +70,7 @@ def write_robot_bag(path: Path, storage: str = "mcap", n_frames: int = 3) -> dic
     map -> rsu_lidar) from the sample scenario, with their own topic names, jittered stamps and
     tracked objects on a Detection3DArray topic in base_link (plus a pedestrian to be dropped)."""
     frames = []
-    for k, fr in enumerate(BagReader(SAMPLE).frames()):
+    for k, fr in enumerate(BagReader(legacy_demo_bag(6)).frames()):
         if k >= n_frames:
             break
         frames.append(fr)

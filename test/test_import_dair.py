@@ -11,13 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import legacy_demo_bag
 
 from v2x_ahd_ros.bag.reader import BagReader
 from v2x_ahd_ros.geometry import boxes_to_corners, inv_se3, rpy_to_rot, se3, transform_boxes
 from v2x_ahd_ros.importer.dair import DairError, calib_to_matrix, import_dair, world_label_boxes
 
 ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "bags" / "sample_test_000"
 WORLD = np.array([3390.0, 2087.0, 20.0])             # DAIR's world is a large local map frame
 T_NOV_LIDAR = np.eye(4)
 T_NOV_LIDAR[:3, :3] = rpy_to_rot(0.0, 0.01, 1.5708)
@@ -50,7 +50,7 @@ def write_dair(root: Path, n_frames: int = 3, batches: tuple[str, ...] = ("7",))
         for s in subs:
             (root / side / s).mkdir(parents=True, exist_ok=True)
     frames = []
-    for k, fr in enumerate(BagReader(SAMPLE).frames()):
+    for k, fr in enumerate(BagReader(legacy_demo_bag(6)).frames()):
         if k >= n_frames * len(batches):
             break
         frames.append(fr)

@@ -1,8 +1,9 @@
-"""The retrained checkpoints of issue 8 (`checkpoints/compact_v2.pt`, and `compact_v3.pt`, its
-fine-tune with rotated matching and the anchor-relative direction target): each loads with the
-model of its config, matches its model card, stays small, and still detects on a scene of
-generator 2 made here from a test-split seed (never trained on): regression floors well below
-what it measured there when it was committed (see the cards)."""
+"""The retrained checkpoints of issue 8: `checkpoints/compact_v2.pt`, and the shipped
+`checkpoints/compact.pt` (trained as compact_v3: compact_v2 fine-tuned with rotated matching and
+the anchor-relative direction target). Each loads with the model of its config, matches its
+model card, stays small, and still detects on a scene of generator 2 made here from a test-split
+seed (never trained on): regression floors well below what it measured there when it was
+committed (see the cards)."""
 
 from __future__ import annotations
 
@@ -20,26 +21,28 @@ from v2x_ahd_ros.sim.cli import run_one
 from v2x_ahd_ros.sim.recipes import split_configs
 
 ROOT = Path(__file__).resolve().parents[1]
+CKPTS = ROOT / "checkpoints"
 N_FRAMES = 4
 
-# name -> AP@0.5 floor (per_frame, protocol v2) on the regression scene. Measured there when each
-# checkpoint was committed (its card's "regression scene"): compact_v2 intermediate 0.8201, ego
-# alone 0.8233; compact_v3 intermediate 0.8570, ego alone 0.8540. On these 4 frames the fusion
-# hardly moves AP (on the validation split it helps: the cards), so the test holds it to "no
-# worse than alone" only. The floors leave room for float differences across machines, not for
-# a broken model or a fusion that hurts.
-FLOORS = {"compact_v2": 0.72, "compact_v3": 0.75}
+# checkpoint -> (its card, its config, AP@0.5 floor per_frame, protocol v2, on the regression
+# scene). Measured there when each checkpoint was committed (its card's "regression scene"):
+# compact_v2 intermediate 0.8201, ego alone 0.8233; compact (as compact_v3) intermediate 0.8570,
+# ego alone 0.8540. On these 4 frames the fusion hardly moves AP (on the validation split it
+# helps: the cards), so the test holds it to "no worse than alone" only. The floors leave room
+# for float differences across machines, not for a broken model or a fusion that hurts.
+CHECKPOINTS = {"compact_v2": ("MODEL_CARD_compact_v2.md", "compact_v2.yaml", 0.72),
+               "compact": ("MODEL_CARD.md", "compact_v3.yaml", 0.75)}
 MAX_LOSS_TO_EGO_ALONE = 0.05
 
 
-@pytest.fixture(scope="module", params=sorted(FLOORS))
+@pytest.fixture(scope="module", params=sorted(CHECKPOINTS))
 def name(request) -> str:
     return request.param
 
 
 @pytest.fixture(scope="module")
 def shipped(name: str):
-    return load_checkpoint(ROOT / "checkpoints" / f"{name}.pt")
+    return load_checkpoint(CKPTS / f"{name}.pt")
 
 
 @pytest.fixture(scope="module")
@@ -52,9 +55,9 @@ def scene(tmp_path_factory) -> Path:
 
 
 def test_checkpoint_is_small_and_has_its_config_model(name: str, shipped) -> None:
-    assert (ROOT / "checkpoints" / f"{name}.pt").stat().st_size <= 30 * 2**20
+    assert (CKPTS / f"{name}.pt").stat().st_size <= 30 * 2**20
     model, cfg, info = shipped
-    want = load_config(ROOT / "config" / f"{name}.yaml").to_dict()
+    want = load_config(ROOT / "config" / CHECKPOINTS[name][1]).to_dict()
     stored = cfg.to_dict()
     for section in want:
         if section != "train":            # the run may override schedule knobs, not the model
@@ -67,7 +70,7 @@ def test_checkpoint_is_small_and_has_its_config_model(name: str, shipped) -> Non
 
 def test_model_card_names_this_checkpoint(name: str, shipped) -> None:
     _, _, info = shipped
-    card = (ROOT / "checkpoints" / f"MODEL_CARD_{name}.md").read_text()
+    card = (CKPTS / CHECKPOINTS[name][0]).read_text()
     ids = re.findall(r"model id `([0-9a-f]{12})`", card)
     assert ids == [info["model_id"]], f"card names {ids}, checkpoint is {info['model_id']}"
     for needed in ("v2x-ahd-train", "bench_targets.py", "bench_real.py", "bench_latency.py",
@@ -76,7 +79,7 @@ def test_model_card_names_this_checkpoint(name: str, shipped) -> None:
 
 
 def test_detects_on_a_held_out_v2_scene_and_fusion_does_not_hurt(name: str, scene: Path) -> None:
-    ckpt = ROOT / "checkpoints" / f"{name}.pt"
+    ckpt = CKPTS / f"{name}.pt"
     rng = PROTOCOLS["v2"].eval_range
     coop = evaluate(checkpoint_frames(ckpt, [scene], rng, "intermediate", protocol="v2"),
                     protocol="v2")
@@ -85,6 +88,6 @@ def test_detects_on_a_held_out_v2_scene_and_fusion_does_not_hurt(name: str, scen
     assert coop.n_gt == alone.n_gt > 50
     print(f"{name} v2 scene: intermediate AP@0.5 {coop.ap(0.5):.4f}, none {alone.ap(0.5):.4f}, "
           f"on ego {coop.n_on_ego}/{alone.n_on_ego}")
-    assert min(coop.ap(0.5), alone.ap(0.5)) >= FLOORS[name]
+    assert min(coop.ap(0.5), alone.ap(0.5)) >= CHECKPOINTS[name][2]
     assert coop.ap(0.5) >= alone.ap(0.5) - MAX_LOSS_TO_EGO_ALONE
     assert coop.n_on_ego == alone.n_on_ego == 0          # never a box on the ego's own car

@@ -298,9 +298,10 @@ def test_cli_generate_and_recipes(tmp_path: Path) -> None:
     assert not (seeds["val"] & seeds["test"])
     for sp in SPLITS:
         assert {c.layout for _, c in split_configs(sp)} == {"cross", "tjunction", "straight"}
-    test_seeds = seeds["test"]
+    # the demo scenario: a test-range seed, no training scenario of either recipe
     demo = dict(SAMPLES)["sample_test_000"]
-    assert demo.seed in test_seeds and demo.seed not in seeds["train"]
+    v2 = {sp: {c.seed for _, c in split_configs(sp, recipe="v2")} for sp in ("train", "val")}
+    assert 3000 <= demo.seed < 4000 and demo.seed not in seeds["train"] | v2["train"] | v2["val"]
 
 
 def test_cli_benchmark_recipes_never_mix(tmp_path: Path) -> None:
@@ -584,19 +585,26 @@ def test_v2_objects_and_sensors_follow_the_ground() -> None:
     assert sc.cfg.vehicle_sensor is not None and sc.cfg.generator == 2
 
 
-def test_sample_recipe_is_generator_1_and_reproduces_committed_bag() -> None:
+@pytest.mark.parametrize("name, generator", [("sample_train_000", 1), ("sample_test_000", 2)])
+def test_sample_recipe_reproduces_committed_bag(name: str, generator: int) -> None:
     from v2x_ahd_ros.bag.reader import BagReader
+    from v2x_ahd_ros.sim.cli import bag_generator
 
-    assert all(c.generator == 1 for _, c in SAMPLES)
-    bag = REPO / "bags" / "sample_train_000"
-    cfg = dict(SAMPLES)["sample_train_000"]
+    bag = REPO / "bags" / name
+    cfg = dict(SAMPLES)[name]
+    assert cfg.generator == bag_generator(bag) == generator
     got = list(BagReader(bag).frames())
-    made = list(Scenario(cfg).frames())
-    assert len(got) == len(made) == cfg.n_frames
-    for g, f in zip(got, made, strict=True):
+    n = min(cfg.n_frames, 3)                 # a generator-2 frame costs ~1 s to make
+    made = [f for _, f in zip(range(n), Scenario(cfg).frames(), strict=False)]
+    assert len(got) == cfg.n_frames and len(made) == n
+    # the bag's x, y, z rounding (bag_quantize_m): a half step at most
+    step = 0.0 if cfg.bag_quantize_m is None else 2.0 ** np.floor(np.log2(cfg.bag_quantize_m))
+    for g, f in zip(got, made, strict=False):
         assert g.stamp_ns == f.stamp_ns
         for k in f.points:
-            assert np.array_equal(g.clouds[k], f.points[k]), k
+            assert g.clouds[k].shape == f.points[k].shape, k
+            assert np.abs(g.clouds[k][:, :3] - f.points[k][:, :3]).max() <= step / 2 + 1e-6, k
+            assert np.array_equal(g.clouds[k][:, 3], f.points[k][:, 3]), k
         og, of = np.argsort(g.gt_ids), np.argsort(f.gt_ids)
         assert np.array_equal(g.gt_ids[og], f.gt_ids[of])
         assert np.allclose(g.gt_boxes[og, :6], f.gt_boxes[of, :6], atol=1e-4)

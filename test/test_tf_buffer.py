@@ -220,7 +220,7 @@ def test_message_objects_and_refused_entries() -> None:
         buf.set_transform_stamped(Obj(header=None))
 
 
-@pytest.mark.parametrize("name, n_poses", [("sample_test_000", 25 * 3),
+@pytest.mark.parametrize("name, n_poses", [("sample_test_000", 10 * 3),
                                            ("sample_train_000", 15 * 3)])
 def test_sample_bag_tf_matches_the_poses(name: str, n_poses: int) -> None:
     """Every sweep of the sample bags has map -> <agent>/lidar on /tf; the buffer's lookup at

@@ -82,6 +82,23 @@ def make_frame(pred_boxes: np.ndarray, pred_scores: np.ndarray, gt_boxes: np.nda
                           ego_box=ego_box, eval_range=eval_range, name=name)
 
 
+def split_ego_box(gt_boxes: np.ndarray, gt_ids: np.ndarray, gt_classes: Sequence[str],
+                  ego_is_vehicle: bool, protocol: str
+                  ) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray | None]:
+    """GT in a vehicle ego's frame -> (boxes, ids, classes, the ego's own box or None): the
+    ego's own car leaves the GT unless the protocol keeps it (opencood)."""
+    from ..model.ego_footprint import ego_box_index
+
+    own = ego_box_index(gt_boxes) if ego_is_vehicle else None
+    ego_box = None if own is None else gt_boxes[own:own + 1]
+    cls = list(gt_classes)
+    if own is not None and not PROTOCOLS[protocol].ego_box_is_gt:
+        rest = np.arange(len(gt_boxes)) != own
+        return (gt_boxes[rest], gt_ids[rest], [c for c, k in zip(cls, rest, strict=True) if k],
+                ego_box)
+    return gt_boxes, gt_ids, cls, ego_box
+
+
 # -- (a) recorded detections -----------------------------------------------------------------
 
 
@@ -94,7 +111,6 @@ def detection_bag_frames(path: str | Path, egos: Sequence[str] | None,
     from ..bag.reader import BagReader
     from ..convert.detections import detections_to_boxes
     from ..geometry import inv_se3, pose_to_matrix, transform_boxes
-    from ..model.ego_footprint import ego_box_index
 
     reader = BagReader(path, strict=strict)
     agents = {a.name: a for a in reader.agents}
@@ -154,11 +170,7 @@ def detection_bag_frames(path: str | Path, egos: Sequence[str] | None,
             p = transform_boxes(T_ego_map, p)
         g[:, 2] += shift
         p[:, 2] += shift
-        own = ego_box_index(g) if agents[ego].is_vehicle else None    # the ego's own car
-        ego_box = None if own is None else g[own:own + 1]
-        if own is not None and not PROTOCOLS[protocol].ego_box_is_gt:
-            rest = np.arange(len(g)) != own
-            g, gids, gcls = g[rest], gids[rest], [c for c, k in zip(gcls, rest, strict=True) if k]
+        g, gids, gcls, ego_box = split_ego_box(g, gids, gcls, agents[ego].is_vehicle, protocol)
         yield make_frame(p, ds.scores, g, gids, eval_range, f"{ego}@{stamp}", protocol=protocol,
                          gt_classes=gcls, ego_box=ego_box)
     if missing:

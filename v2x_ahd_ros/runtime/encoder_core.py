@@ -41,7 +41,7 @@ class EncoderParams:
     mode: str = "intermediate"
     frame_id: str = ""                  # default <agent>/lidar
     world_frame_id: str = "map"
-    max_points: int = 200_000           # beyond: deterministic subsample to this many
+    max_points: int = 300_000           # beyond: deterministic subsample (128 beams fit)
     min_points: int = 1
     pose_tolerance_s: float = 0.02      # |cloud stamp - pose stamp| accepted for a match
     pose_wait_s: float = 0.2            # how long a cloud waits for its pose

@@ -89,6 +89,9 @@ class ScenarioConfig:
     pedestrians_range: tuple[int, int] = (6, 30)   # generator 2 only
     cyclists_range: tuple[int, int] = (2, 10)      # generator 2 only
     parking: bool = True                            # generator 2: parking strips along kerbs
+    # Bag only: x, y, z rounded to a power-of-two step <= this (ScenarioWriter quantize_m);
+    # None stores the points exactly. The committed samples use it to stay small.
+    bag_quantize_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.generator not in GENERATORS:
@@ -504,7 +507,7 @@ def write_scenario(path: str | Path, scenario: Scenario,
 
     frames = scenario.frames() if frames is None else frames
     n_frames = n_points = n_gt = 0
-    with open_writer(path, scenario.agent_infos()) as w:
+    with open_writer(path, scenario.agent_infos(), scenario.cfg.bag_quantize_m) as w:
         if scenario.cfg.generator >= 2:
             # metadata.yaml custom_data: which generator made the bag (absent = generator 1, so
             # regenerated sample bags stay byte-identical). The writer has no public hook yet.

@@ -94,6 +94,7 @@ class DemoResult:
     phases_s: dict[str, float] = field(default_factory=dict)
     out_bag: Path | None = None
     eval_range: list[float] = field(default_factory=list)
+    protocol: str = "v2"
     pr_curves: list[Path] = field(default_factory=list)
     recording: Any = None                                        # tools.recording.ViewBag
     marker_lifetime_s: float = 0.0
@@ -138,6 +139,7 @@ class DemoResult:
             "exit_codes": self.exit_codes, "phases_s": self.phases_s,
             "detections_bag": str(self.out_bag) if self.out_bag else None,
             "eval_range": self.eval_range,
+            "protocol": self.protocol,
             "pr_curves": [str(p) for p in self.pr_curves],
             "marker_lifetime_s": self.marker_lifetime_s,
         }
@@ -163,7 +165,8 @@ class DemoResult:
             r = self.report
             rng = " ".join(f"{v:g}" for v in self.eval_range)
             lines.append(f"{'AP (' + r.iou_mode + ' IoU)':<22}{'@0.5':>8}{'@0.7':>8}"
-                         f"   ({r.n_gt} GT, {r.n_pred} detections; range [{rng}])")
+                         f"   ({r.n_gt} GT, {r.n_pred} detections; protocol {self.protocol}, "
+                         f"range [{rng}])")
             for mode, label in (("per_frame", "per_frame (OpenCOOD)"),
                                 ("global_sort", "global_sort")):
                 lines.append(f"  {label:<20}{r.ap(0.5, mode):>8.4f}{r.ap(0.7, mode):>8.4f}")
@@ -469,12 +472,16 @@ def run_demo(args: argparse.Namespace) -> DemoResult:
         else:
             res.frames_lost.append(stamp)
     t0 = time.monotonic()
+    from v2x_ahd_ros.eval.evaluator import PROTOCOLS
+
+    z_lo, z_hi = PROTOCOLS[args.protocol].eval_range[2::3]
     eval_range = (list(args.eval_range) if args.eval_range is not None else
-                  [grid.x_range[0], grid.y_range[0], -3.0, grid.x_range[1], grid.y_range[1], 1.0])
+                  [grid.x_range[0], grid.y_range[0], z_lo, grid.x_range[1], grid.y_range[1], z_hi])
     res.eval_range = eval_range
-    ego_h = next(a.sensor_height for a in agents_info if a.name == ego)
+    res.protocol = args.protocol
     _evaluate(res, bag, out_bag, det_topic, lat_topic, grid, eval_range,
-              ego_h - grid.ref_sensor_height, used, args.pictures, out)
+              ego_info0.sensor_height - grid.ref_sensor_height, ego_info0.is_vehicle, used,
+              args.pictures, out)
     if res.report is not None:
         from v2x_ahd_ros.eval.cli import save_pr_curves
 
@@ -507,18 +514,19 @@ def _header_stamps(bag: Path, topic: str) -> list[int]:
 
 
 def _evaluate(res: DemoResult, bag: Path, out_bag: Path, det_topic: str, lat_topic: str,
-              grid: Any, eval_range: list[float], z_shift: float, used: list[str],
-              n_pictures: int, out: Path) -> None:
+              grid: Any, eval_range: list[float], z_shift: float, ego_is_vehicle: bool,
+              used: list[str], n_pictures: int, out: Path) -> None:
     """Read the recorded detections back, score them against the bag's GT, draw pictures.
 
-    Same protocol as ``v2x-ahd-eval --detections-bag`` (eval/cli.py ``make_frame``: the peers'
-    GT selection and prediction range filter, in the height-normalized ego frame), except that
-    a played sweep without detections still counts, with no predictions (its GT are misses).
+    Same protocol as ``v2x-ahd-eval --detections-bag`` (eval/cli.py ``make_frame``: the
+    protocol's GT selection and prediction range filter, in the height-normalized ego frame,
+    the ego's own car out of its GT), except that a played sweep without detections still
+    counts, with no predictions (its GT are misses).
     """
     from v2x_ahd_ros.bag.reader import BagReader
     from v2x_ahd_ros.convert.detections import detections_to_boxes
     from v2x_ahd_ros.convert.stamps import stamp_to_ns
-    from v2x_ahd_ros.eval.cli import make_frame
+    from v2x_ahd_ros.eval.cli import make_frame, split_ego_box
     from v2x_ahd_ros.eval.evaluator import evaluate
     from v2x_ahd_ros.geometry import inv_se3, transform_boxes, transform_points
     from v2x_ahd_ros.tools.bev_plot import plot_bev
@@ -548,8 +556,11 @@ def _evaluate(res: DemoResult, bag: Path, out_bag: Path, det_topic: str, lat_top
         p, sc = (d.boxes.copy(), d.scores) if d is not None else (empty.copy(), np.zeros(0))
         g[:, 2] += z_shift
         p[:, 2] += z_shift
-        result = make_frame(p, sc, g, fr.gt_ids if len(fr.gt_boxes) else None, eval_range,
-                            f"{bag.name}@{fr.stamp_ns}")
+        g, gids, gcls, ego_box = split_ego_box(g, np.asarray(fr.gt_ids).reshape(-1),
+                                               fr.gt_classes, ego_is_vehicle, res.protocol)
+        result = make_frame(p, sc, g, gids if len(g) else None, eval_range,
+                            f"{bag.name}@{fr.stamp_ns}", protocol=res.protocol,
+                            gt_classes=gcls, ego_box=ego_box)
         frames.append(result)
         if fr.stamp_ns in picture_stamps:
             clouds, others = [], []
@@ -598,10 +609,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads per encoder node (the fusion node gets max(N, 2)); the "
                         "encoders of one sweep run at the same time, so 1 suits a 2-core CPU")
+    p.add_argument("--protocol", choices=("v2", "opencood"), default="v2",
+                   help="evaluation protocol, as v2x-ahd-eval --protocol (default v2: every "
+                        "vehicle class, pedestrians and cyclists don't care)")
     p.add_argument("--eval-range", type=float, nargs=6, default=None,
                    metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                    help="GT kept with all 8 corners inside, predictions with BEV corners inside "
-                        "(default: the model grid's x/y range, z -3..1)")
+                        "(default: the model grid's x/y range, the protocol's z range)")
     p.add_argument("--wait-window", type=float, default=3.0,
                    help="fusion node's wait for the other agents of a sweep, s (CPU: generous; "
                         "it fires as soon as every agent delivered)")
