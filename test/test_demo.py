@@ -79,6 +79,18 @@ def test_demo_end_to_end(tiny_scenario: tuple[Path, Path], tmp_path: Path) -> No
     r = BagReader(out / "detections")
     stamps = [r.decode(m).header.stamp for m in r.messages(["/cav_0/detections"])]
     assert len(stamps) == N_FRAMES
+    # ... and scored as v2x-ahd-eval --detections-bag scores it (protocol v2 by default: the
+    # scene's pedestrians and cyclists don't care, the ego's own car not a target).
+    from v2x_ahd_ros.eval.cli import detection_bag_frames
+    from v2x_ahd_ros.eval.evaluator import evaluate
+    from v2x_ahd_ros.model.checkpoint import load_checkpoint
+
+    assert s["protocol"] == "v2" and "protocol v2" in text
+    ref_h = load_checkpoint(ckpt)[1].grid.ref_sensor_height
+    ref = evaluate(list(detection_bag_frames(out / "detections", ["cav_0"], s["eval_range"],
+                                             ref_h, protocol="v2")))
+    assert s["eval"]["counts"]["gt"] == ref.n_gt
+    assert s["eval"]["ap"]["per_frame"]["0.5"] == pytest.approx(ref.ap(0.5), abs=1e-9)
 
 
 def test_demo_bad_checkpoint_fails_clearly(tiny_scenario: tuple[Path, Path],

@@ -114,7 +114,7 @@ def _sample(name: str, split: str, i: int, n_frames: int, n_cavs: int, n_rsus: i
 # - sample_test_000, the demo scenario: generator 2 with recipe v2's sensors (vlp32c, pandar128),
 #   what the shipped checkpoint was trained on; a test-range seed outside recipe v2's test
 #   scenarios (3100-3111), never trained on. 10 frames and x, y, z rounded to 2^-7 m (error
-#   <= 4 mm, below the sensors' range noise) keep it near 20 MB: a pandar128 sweep is ~300k
+#   <= 4 mm, below the sensors' range noise) keep it near 20 MB: a pandar128 sweep is ~210k
 #   points. Seed 3150 was the first candidate; 3151 replaced it because intermediate fusion did
 #   not beat the ego alone there (AP@0.5 0.757 vs 0.764, bags/README.md).
 # - sample_train_000: generator 1 (lighter legacy sensors), kept frame for frame as it was made

@@ -584,7 +584,7 @@ def _evaluate(res: DemoResult, bag: Path, out_bag: Path, det_topic: str, lat_top
     if len(frames) != len(played):
         _log(f"warning: {len(played) - len(frames)} played sweeps have no frame in the bag "
              "reader (skipped as bad input?); they are not scored")
-    res.report = evaluate(frames, iou_thresholds=(0.3, 0.5, 0.7))
+    res.report = evaluate(frames, iou_thresholds=(0.3, 0.5, 0.7), protocol=res.protocol)
 
 
 def build_parser() -> argparse.ArgumentParser:
