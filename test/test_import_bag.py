@@ -67,8 +67,9 @@ class _Writer:
 
 def write_robot_bag(path: Path, storage: str = "mcap", n_frames: int = 3) -> dict:
     """cav_0 (map -> odom -> base_link -> velodyne, /tf + /tf_static) and rsu_0 (static
-    map -> rsu_lidar) from the sample scenario, with their own topic names, jittered stamps and
-    tracked objects on a Detection3DArray topic in base_link (plus a pedestrian to be dropped)."""
+    map -> rsu_lidar) from the generator-1 demo scenario (LEGACY_DEMO), with their own topic
+    names, jittered stamps and tracked objects on a Detection3DArray topic in base_link (plus a
+    pedestrian to be dropped)."""
     frames = []
     for k, fr in enumerate(BagReader(legacy_demo_bag(6)).frames()):
         if k >= n_frames:
