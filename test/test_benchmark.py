@@ -5,6 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -251,6 +255,43 @@ def test_time_budget_stops_resumably(quick, tmp_path, capsys):
     assert json.loads((tmp_path / "plan.json").read_text())["iterations_per_run"] == 2
     assert bench_main(argv[:4] + ["--iters", "5", "--time-budget", "0"]) == 2
     assert "planned with 2 iterations" in capsys.readouterr().err
+
+
+def test_sigterm_stops_parallel_trainings_resumably(quick, tmp_path):
+    """SIGTERM to the benchmark (a service manager's stop; Ctrl-C reaches it the same way):
+    its training processes save their last.pt, it records the call and exits 3 with a message,
+    not a traceback, and leaves no child behind."""
+    out, _ = quick
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "v2x_ahd_ros.benchmark.cli", "--out",
+                             str(tmp_path), "--data", str(out / "data"), "--iters", "400",
+                             "--jobs", "2"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        # until both training processes are in their loop (a train.log says "training")
+        while len([p for p in (tmp_path / "runs").glob("*/train.log")
+                   if "training" in p.read_text()]) < 2:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.5)
+        children = [int(x) for x in subprocess.run(["pgrep", "-P", str(proc.pid)],
+                                                   capture_output=True, text=True).stdout.split()]
+        assert len(children) == 2, children
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 3, err
+    assert "stopped by a signal" in err and "Traceback" not in err, err
+    assert all(not Path(f"/proc/{c}").exists() for c in children), children
+    started = [d for d in (tmp_path / "runs").iterdir() if (d / "train.log").exists()]
+    assert len(started) == 2
+    for d in started:                          # stopped short: last.pt to resume from, not done
+        assert (d / "last.pt").exists() and not (d / "run.json").exists(), d
+    legs = json.loads((tmp_path / "legs.json").read_text())
+    assert legs[-1]["complete"] is False and legs[-1]["interrupted"] is True
 
 
 def test_eval_cli_reproduces_a_row(quick, tmp_path, capsys):

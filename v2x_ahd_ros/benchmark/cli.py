@@ -197,6 +197,24 @@ def _planned_iters(out: Path, iters: int, forced: bool,
     return iters
 
 
+def _sigterm_as_interrupt() -> Any:
+    """SIGTERM raises KeyboardInterrupt (as SIGINT does) while the plan runs; returns the
+    previous handler (None off the main thread, where no handler can be set)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, signal.default_int_handler)
+
+
+def _restore_sigterm(prev: Any) -> None:
+    import signal
+
+    if prev is not None:
+        signal.signal(signal.SIGTERM, prev)
+
+
 def _legs(out: Path, leg: dict[str, Any]) -> list[dict[str, Any]]:
     """Every call of the full run under OUT (start, wall, complete): the benchmark's wall time
     is their sum."""
@@ -274,17 +292,32 @@ def main(argv: list[str] | None = None) -> int:
     # 2 iterations are one epoch of the tiny split, so a warm-start source needs
     # PRETRAIN_FACTOR epochs).
     epochs = PRETRAIN_FACTOR if args.quick else 1000
-    results = run_plan(plan, data, args.out, epochs=epochs, max_iters=iters,
-                       threads=args.threads, device=device, max_frames=max_frames,
-                       latency_samples=args.latency_samples or (2 if args.quick else 20),
-                       frame_stride=stride, protocol=args.protocol, jobs=args.jobs,
-                       deadline=deadline)
+    # SIGTERM stops it as Ctrl-C does: the training children are told to stop and save their
+    # last.pt (runner.run_trainings), and this call ends resumably instead of with a traceback.
+    prev_term = _sigterm_as_interrupt()
+    try:
+        results = run_plan(plan, data, args.out, epochs=epochs, max_iters=iters,
+                           threads=args.threads, device=device, max_frames=max_frames,
+                           latency_samples=args.latency_samples or (2 if args.quick else 20),
+                           frame_stride=stride, protocol=args.protocol, jobs=args.jobs,
+                           deadline=deadline)
+    except KeyboardInterrupt:
+        wall = round(time.perf_counter() - t0, 1)
+        _legs(args.out, {"started": started, "wall_s": wall, "complete": False,
+                         "interrupted": True})
+        print(f"v2x-ahd-benchmark: stopped by a signal after {wall:.0f} s; unfinished runs "
+              "saved their last.pt: run the same command again to continue", file=sys.stderr)
+        return EXIT_INCOMPLETE
+    finally:
+        _restore_sigterm(prev_term)
     wall = round(time.perf_counter() - t0, 1)
     legs = _legs(args.out, {"started": started, "wall_s": wall,
                             "complete": results["complete"], **results["progress"]})
     if not results["complete"]:
         p = results["progress"]
-        print(f"v2x-ahd-benchmark: time budget reached after {wall:.0f} s: "
+        why = ("time budget reached" if deadline is not None and time.monotonic() >= deadline
+               else "stopped before the end (a run was stopped by a signal)")
+        print(f"v2x-ahd-benchmark: {why} after {wall:.0f} s: "
               f"{p['trains_done']}/{p['trains']} training runs"
               + (f", {p['evals_done']}/{p['evals']} evaluations" if "evals" in p else "")
               + " done; run the same command again to continue", file=sys.stderr)
