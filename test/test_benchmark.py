@@ -257,6 +257,20 @@ def test_time_budget_stops_resumably(quick, tmp_path, capsys):
     assert "planned with 2 iterations" in capsys.readouterr().err
 
 
+def _children(pid: int) -> list[int]:
+    """The direct children of ``pid`` (Linux /proc: field 4 of /proc/<pid>/stat, after the
+    parenthesized command name)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue                                  # exited meanwhile
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
 def test_sigterm_stops_parallel_trainings_resumably(quick, tmp_path):
     """SIGTERM to the benchmark (a service manager's stop; Ctrl-C reaches it the same way):
     its training processes save their last.pt, it records the call and exits 3 with a message,
@@ -274,8 +288,7 @@ def test_sigterm_stops_parallel_trainings_resumably(quick, tmp_path):
                    if "training" in p.read_text()]) < 2:
             assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
             time.sleep(0.5)
-        children = [int(x) for x in subprocess.run(["pgrep", "-P", str(proc.pid)],
-                                                   capture_output=True, text=True).stdout.split()]
+        children = _children(proc.pid)
         assert len(children) == 2, children
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=120)
