@@ -20,12 +20,16 @@ checkout; --quick writes them under --out unless --docs is given).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime
 import json
 import logging
+import signal
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -197,21 +201,17 @@ def _planned_iters(out: Path, iters: int, forced: bool,
     return iters
 
 
-def _sigterm_as_interrupt() -> Any:
-    """SIGTERM raises KeyboardInterrupt (as SIGINT does) while the plan runs; returns the
-    previous handler (None off the main thread, where no handler can be set)."""
-    import signal
-    import threading
-
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM raises KeyboardInterrupt (as SIGINT does) inside the block; the previous handler
+    comes back after it (off the main thread no handler can be set: nothing changes)."""
     if threading.current_thread() is not threading.main_thread():
-        return None
-    return signal.signal(signal.SIGTERM, signal.default_int_handler)
-
-
-def _restore_sigterm(prev: Any) -> None:
-    import signal
-
-    if prev is not None:
+        yield
+        return
+    prev = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        yield
+    finally:
         signal.signal(signal.SIGTERM, prev)
 
 
@@ -294,13 +294,13 @@ def main(argv: list[str] | None = None) -> int:
     epochs = PRETRAIN_FACTOR if args.quick else 1000
     # SIGTERM stops it as Ctrl-C does: the training children are told to stop and save their
     # last.pt (runner.run_trainings), and this call ends resumably instead of with a traceback.
-    prev_term = _sigterm_as_interrupt()
     try:
-        results = run_plan(plan, data, args.out, epochs=epochs, max_iters=iters,
-                           threads=args.threads, device=device, max_frames=max_frames,
-                           latency_samples=args.latency_samples or (2 if args.quick else 20),
-                           frame_stride=stride, protocol=args.protocol, jobs=args.jobs,
-                           deadline=deadline)
+        with _sigterm_as_interrupt():
+            results = run_plan(plan, data, args.out, epochs=epochs, max_iters=iters,
+                               threads=args.threads, device=device, max_frames=max_frames,
+                               latency_samples=args.latency_samples or (2 if args.quick else 20),
+                               frame_stride=stride, protocol=args.protocol, jobs=args.jobs,
+                               deadline=deadline)
     except KeyboardInterrupt:
         wall = round(time.perf_counter() - t0, 1)
         _legs(args.out, {"started": started, "wall_s": wall, "complete": False,
@@ -308,8 +308,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"v2x-ahd-benchmark: stopped by a signal after {wall:.0f} s; unfinished runs "
               "saved their last.pt: run the same command again to continue", file=sys.stderr)
         return EXIT_INCOMPLETE
-    finally:
-        _restore_sigterm(prev_term)
     wall = round(time.perf_counter() - t0, 1)
     legs = _legs(args.out, {"started": started, "wall_s": wall,
                             "complete": results["complete"], **results["progress"]})
